@@ -1,0 +1,210 @@
+"""The Whitted recursion, level by level.
+
+A *level* is a batch of rays with the same number of bounces behind them. Each level is
+intersected, shaded (its local terms are added, times the path weight, to the pixel sample
+the ray belongs to) and turned into the next level's rays: mirror rays with weight
+``w_r`` and refracted rays with weight ``w_t``. The program is unrolled over levels, so
+compile time grows linearly with ``max_depth``, and each level is rematerialized in reverse
+mode (``jax.checkpoint``), so memory holds one level's intermediates at a time.
+
+How the next level is formed (``branching``) is the speed/accuracy knob:
+
+* ``"tree"``: every branch of every ray; level ``k`` has ``2^k`` times as many rays as
+  level 0 where both reflection and refraction exist. Exact.
+* ``"wavefront"``: the live rays (those whose material reflects or transmits at all) are
+  compacted into a fixed capacity per level. Exact while no level overflows; otherwise the
+  rays beyond the capacity are dropped and the dropped weight is reported.
+* ``"sample"``: one branch per ray, chosen with probability proportional to its weight, the
+  weight divided by that probability (unbiased; the probability carries no gradient, so the
+  gradient is unbiased too). Level size stays constant.
+
+Where only one of reflection and refraction exists there is nothing to branch on and all
+three modes are the same exact computation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _lights, _shading
+from ._math import dot, normalize
+from ._optics import fresnel_exact, fresnel_schlick, refract
+from .geometry import MISS, closest_hit, occluded, surface
+
+BRANCHING = ("tree", "wavefront", "sample")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the compiled program contains: chosen from the scene's structure plus the parameters
+    being varied, never from values alone (a term whose parameter is differentiated stays)."""
+
+    spp: int
+    sampler: str
+    max_depth: int
+    epsilon: float
+    branching: str
+    capacity: int  # rays per level for "wavefront"
+    ambient: bool
+    diffuse: bool
+    phong: bool
+    mirror: bool
+    refract: bool
+    fresnel: tuple[str, ...]  # per material
+    can_reflect: tuple[bool, ...]  # per material: a mirror ray can carry weight
+    can_refract: tuple[bool, ...]
+
+    @property
+    def uses_fresnel(self) -> bool:
+        return any(f != "none" for f, a, b in zip(self.fresnel, self.can_reflect, self.can_refract) if a or b)
+
+
+class Rays(NamedTuple):
+    o: jnp.ndarray  # (N, 3)
+    d: jnp.ndarray  # (N, 3) unit
+    w: jnp.ndarray  # (N, 3) path weight
+    sample: jnp.ndarray  # (N,) index of the pixel sample the ray contributes to
+    alive: jnp.ndarray  # (N,) bool
+
+
+class Materials(NamedTuple):
+    """Per-material parameter arrays, indexed by material id."""
+
+    rho: jnp.ndarray  # (M, 3)
+    rho_s: jnp.ndarray
+    p: jnp.ndarray  # (M,)
+    rho_r: jnp.ndarray
+    rho_t: jnp.ndarray
+    eta: jnp.ndarray  # (M,)
+
+
+def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v):
+    """Ambient, Lambert and Phong at the hits (shadow rays included)."""
+    m = surf.material
+    rho = mats.rho[m]
+    out = jnp.zeros_like(surf.x)
+    if plan.ambient:
+        out = out + _shading.ambient(rho, params["ambient"])
+    if not (plan.diffuse or plan.phong):
+        return out
+    rho_s, p = mats.rho_s[m], mats.p[m]
+    for inc in _lights.incident(scene.lights, params, surf.x):
+        eps = plan.epsilon
+        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps)
+        vis = jnp.where(blocked, 0.0, 1.0)[:, None]
+        if plan.diffuse:
+            out = out + vis * _shading.lambert(rho, inc.li, hit_n, inc.l)
+        if plan.phong:
+            out = out + vis * _shading.phong(rho_s, p, inc.li, hit_n, inc.l, v)
+    return out
+
+
+def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, depth: int, key):
+    """Shade one level; return its contribution per ray and the candidate children."""
+    hit = closest_hit(scene.geometry, rays.o, rays.d, tmin)
+    surf = surface(scene.geometry, hit, rays.o, rays.d)
+    missed = hit.kind == MISS
+    v = -rays.d
+    inside = dot(surf.ng, rays.d) > 0  # the ray arrives from the shape's inside
+    sign = jnp.where(inside, -1.0, 1.0)[:, None]
+    ng = surf.ng * sign
+    n = jnp.where((dot(surf.ns, ng) < 0)[:, None], -surf.ns, surf.ns)
+    local = _local(plan, scene, mats, params, surf, n, v)
+    radiance = jnp.where(missed[:, None], params["background"], local)
+    contrib = jnp.where(rays.alive[:, None], rays.w * radiance, 0.0)
+    if depth >= plan.max_depth or not (plan.mirror or plan.refract):
+        return contrib, ()
+    m = surf.material
+    live = rays.alive & ~missed
+    eta = mats.eta[m]
+    eta1 = jnp.where(inside, eta, 1.0)
+    eta2 = jnp.where(inside, 1.0, eta)
+    cos1 = dot(n, v)
+    if plan.uses_fresnel:
+        modes = np.array([{"none": 0, "exact": 1, "schlick": 2}[f] for f in plan.fresnel], np.int32)
+        mode = jnp.asarray(modes)[m]
+        f = jnp.zeros_like(cos1)
+        if "exact" in plan.fresnel:
+            f = jnp.where(mode == 1, fresnel_exact(cos1, eta1, eta2), f)
+        if "schlick" in plan.fresnel:
+            f = jnp.where(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
+        fres = (mode != 0)[:, None]
+        f = f[:, None]
+    children = []
+    if plan.mirror:
+        w_r = mats.rho_r[m]
+        if plan.uses_fresnel:
+            w_r = jnp.where(fres, w_r * f, w_r)
+        ok = live & jnp.asarray(np.array(plan.can_reflect))[m]
+        children.append(Rays(surf.x, normalize(2.0 * cos1[:, None] * n - v), rays.w * w_r, rays.sample, ok))
+    if plan.refract:
+        t, tir = refract(v, n, eta1 / eta2)
+        w_t = mats.rho_t[m]
+        if plan.uses_fresnel:
+            w_t = jnp.where(fres, w_t * (1.0 - f), w_t)
+        ok = live & ~tir & jnp.asarray(np.array(plan.can_refract))[m]
+        w_t = jnp.where(tir[:, None], 0.0, w_t)
+        children.append(Rays(surf.x, normalize(t), rays.w * w_t, rays.sample, ok))
+    return contrib, tuple(children)
+
+
+def _concat(children):
+    return Rays(*(jnp.concatenate(parts) for parts in zip(*children)))
+
+
+def _compact(rays: Rays, capacity: int):
+    """Keep the live rays, in order, in ``capacity`` slots; return them and the weight dropped."""
+    n = rays.alive.shape[0]
+    if capacity >= n:
+        return rays, jnp.zeros((), rays.w.dtype)
+    (idx,) = jnp.nonzero(rays.alive, size=capacity, fill_value=0)
+    count = jnp.cumsum(rays.alive)
+    kept = jnp.arange(capacity) < count[-1]
+    out = Rays(rays.o[idx], rays.d[idx], rays.w[idx], rays.sample[idx], rays.alive[idx] & kept)
+    rank = count - 1
+    lost = rays.alive & (rank >= capacity)
+    dropped = jnp.sum(jnp.where(lost[:, None], jax.lax.stop_gradient(rays.w), 0.0))
+    return out, dropped
+
+
+def _sample_branch(children, key):
+    refl, refr = children
+    a = jax.lax.stop_gradient(jnp.where(refl.alive, jnp.mean(refl.w, -1), 0.0))
+    b = jax.lax.stop_gradient(jnp.where(refr.alive, jnp.mean(refr.w, -1), 0.0))
+    total = a + b
+    p_r = jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), 1.0)
+    u = jax.random.uniform(key, p_r.shape, p_r.dtype)
+    take_r = u < p_r
+    prob = jnp.where(take_r, p_r, 1.0 - p_r)
+    scale = jnp.where(prob > 0, 1.0 / jnp.where(prob > 0, prob, 1.0), 0.0)[:, None]
+    pick = lambda x, y: jnp.where(take_r.reshape(take_r.shape + (1,) * (x.ndim - 1)), x, y)
+    return Rays(pick(refl.o, refr.o), pick(refl.d, refr.d), pick(refl.w, refr.w) * scale, refl.sample,
+                pick(refl.alive, refr.alive))
+
+
+def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key):
+    """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits."""
+    radiance = jnp.zeros((rays.o.shape[0], 3), rays.o.dtype)
+    dropped = jnp.zeros((), rays.o.dtype)
+    for depth in range(plan.max_depth + 1):
+        tmin = 0.0 if depth == 0 else plan.epsilon
+        step = jax.checkpoint(lambda s, m, p, r, k, depth=depth, tmin=tmin: _level(plan, s, m, p, r, tmin, depth, k))
+        contrib, children = step(scene, mats, params, rays, jax.random.fold_in(key, depth))
+        radiance = radiance.at[rays.sample].add(contrib)
+        if not children:
+            break
+        if len(children) == 1:
+            rays = children[0]
+        elif plan.branching == "tree":
+            rays = _concat(children)
+        elif plan.branching == "wavefront":
+            rays, lost = _compact(_concat(children), plan.capacity)
+            dropped = dropped + lost
+        else:
+            rays = _sample_branch(children, jax.random.fold_in(key, 1000 + depth))
+    return radiance, dropped

@@ -1,0 +1,64 @@
+"""Reflection, refraction and dielectric Fresnel: small pure functions, tested alone.
+
+Conventions: ``v`` points away from the surface toward where the ray came from
+(``v = -ray direction``), ``n`` is the unit normal turned to the side of ``v`` (``n.v >= 0``),
+``eta1`` is the index on ``v``'s side and ``eta2`` the index on the other side.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._math import dot, safe_div, safe_sqrt
+
+
+def reflect(v, n):
+    """Mirror direction ``r = 2 n (n.v) - v``."""
+    return 2.0 * dot(n, v)[..., None] * n - v
+
+
+def refract_cos2_sq(cos1, ratio):
+    """``1 - ratio^2 (1 - cos1^2)`` with ``ratio = eta1/eta2``: below 0 means total internal reflection."""
+    return 1.0 - ratio * ratio * (1.0 - cos1 * cos1)
+
+
+def refract(v, n, ratio):
+    """Snell's law: ``t = ratio ((v.n) n - v) - n sqrt(1 - ratio^2 (1 - (v.n)^2))``.
+
+    Returns ``(t, tir)``; where ``tir`` is true there is no refracted ray and ``t`` is 0.
+    """
+    vn = dot(v, n)
+    k = refract_cos2_sq(vn, ratio)
+    tir = k < 0
+    t = ratio[..., None] * (vn[..., None] * n - v) - n * safe_sqrt(k)[..., None]
+    return jnp.where(tir[..., None], 0.0, t), tir
+
+
+def fresnel_exact(cos1, eta1, eta2):
+    """Unpolarized dielectric reflectance ``F = (rho_par^2 + rho_perp^2) / 2``.
+
+    ``cos1 = clamp(n.v, 0, 1)``; total internal reflection gives ``F = 1``. At grazing
+    incidence (both cosines 0) the limit ``F = 1`` is returned.
+    """
+    cos1 = jnp.clip(cos1, 0.0, 1.0)
+    ratio = eta1 / eta2
+    k = refract_cos2_sq(cos1, ratio)
+    tir = k < 0
+    cos2 = safe_sqrt(k)
+    r_par = safe_div(eta2 * cos1 - eta1 * cos2, eta2 * cos1 + eta1 * cos2, 1.0)
+    r_perp = safe_div(eta1 * cos1 - eta2 * cos2, eta1 * cos1 + eta2 * cos2, 1.0)
+    f = 0.5 * (r_par * r_par + r_perp * r_perp)
+    return jnp.where(tir, 1.0, f)
+
+
+def fresnel_schlick(cos1, eta1, eta2):
+    """Schlick's ``F = R0 + (1 - R0)(1 - cos)^5`` with the cosine on the optically thinner side."""
+    cos1 = jnp.clip(cos1, 0.0, 1.0)
+    ratio = eta1 / eta2
+    k = refract_cos2_sq(cos1, ratio)
+    tir = k < 0
+    cos2 = safe_sqrt(k)
+    cos = jnp.where(eta1 <= eta2, cos1, cos2)
+    r0 = jnp.square((eta1 - eta2) / (eta1 + eta2))
+    f = r0 + (1.0 - r0) * (1.0 - cos) ** 5
+    return jnp.where(tir, 1.0, f)

@@ -1,0 +1,304 @@
+"""Scene files and documents -> :class:`Scene`: static structure plus a parameter pytree.
+
+Everything here runs on the host, once per scene: validation (each error names the file,
+the field and the problem), mesh loading, the default epsilon, and the flattening of shapes
+into arrays per primitive kind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._errors import SceneError
+from ._validate import Reader
+from .geometry import Geometry, Patches, Planes, Spheres
+from .geometry._mesh import load_mesh
+
+MATERIAL_FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")
+COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")
+FRESNEL = ("none", "exact", "schlick")
+SAMPLERS = ("center", "grid", "stratified", "random")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The scene's ``render`` block, with defaults filled in."""
+
+    spp: int = 1
+    sampler: str = "center"
+    seed: int = 0
+    max_depth: int = 4
+    epsilon: float = 1e-4
+
+
+class Camera(eqx.Module):
+    eye: Float[Array, "3"]
+    look_at: Float[Array, "3"]
+    up: Float[Array, "3"]
+    fov: float = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+
+class Lights(eqx.Module):
+    """Point lights (power in the parameters) and directional lights (irradiance in the parameters)."""
+
+    position: Float[Array, "Lp 3"]
+    direction: Float[Array, "Ld 3"]  # unit, toward the light
+    point_paths: tuple[str, ...] = eqx.field(static=True)
+    directional_paths: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def count(self) -> int:
+        return len(self.point_paths) + len(self.directional_paths)
+
+
+class Scene(eqx.Module):
+    """A loaded scene: what exists (static structure, geometry arrays) and what varies (``params``)."""
+
+    camera: Camera
+    geometry: Geometry
+    lights: Lights
+    params: dict[str, np.ndarray]
+    materials: tuple[str, ...] = eqx.field(static=True)
+    fresnel: tuple[str, ...] = eqx.field(static=True)
+    settings: Settings = eqx.field(static=True)
+    file: Optional[str] = eqx.field(static=True, default=None)
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Load a scene file (JSON, format 1). Raises :class:`SceneError` on any invalid input."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError as e:
+        raise SceneError(path, "<file>", f"cannot read: {e.strerror or e}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneError(path, "<file>", f"invalid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except UnicodeDecodeError:
+        raise SceneError(path, "<file>", "not UTF-8 text") from None
+    return scene_from_dict(doc, base_dir=os.path.dirname(os.path.abspath(path)), file=path)
+
+
+def scene_from_dict(doc: Mapping[str, Any], *, base_dir: str | os.PathLike = ".", file: str | None = None) -> Scene:
+    """Build a scene from a document (the parsed JSON); mesh files resolve against ``base_dir``."""
+    return _Loader(file, os.fspath(base_dir)).scene(doc)
+
+
+class _Loader:
+    def __init__(self, file: str | None, base_dir: str):
+        self.r = Reader(file)
+        self.base_dir = base_dir
+
+    def scene(self, doc: Any) -> Scene:
+        r = self.r
+        doc = r.object(doc, "", ("format", "camera", "render", "background", "ambient", "materials", "shapes", "lights"),
+                       required=("camera",))
+        if "format" in doc:
+            fmt = r.integer(doc["format"], "format")
+            if fmt != 1:
+                raise r.fail("format", f"unsupported format {fmt} (this renderer reads format 1)")
+        camera = self.camera(doc["camera"])
+        params: dict[str, np.ndarray] = {
+            "ambient": r.color(doc.get("ambient", 0.0), "ambient"),
+            "background": r.color(doc.get("background", 0.0), "background"),
+        }
+        names, fresnel = self.materials(doc.get("materials", {}), params)
+        index = {name: i for i, name in enumerate(names)}
+        spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index)
+        lights = self.lights(doc.get("lights", []), params)
+        points.append(np.asarray(camera.eye)[None])
+        settings = self.settings(doc.get("render", {}), np.concatenate([np.reshape(p, (-1, 3)) for p in points]))
+        return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
+                     materials=names, fresnel=fresnel, settings=settings, file=r.file)
+
+    def camera(self, c: Any) -> Camera:
+        r = self.r
+        c = r.object(c, "camera", ("eye", "look_at", "up", "fov", "width", "height"),
+                     required=("eye", "look_at", "up", "fov", "width", "height"))
+        eye, look_at = r.vector(c["eye"], "camera.eye"), r.vector(c["look_at"], "camera.look_at")
+        up = r.vector(c["up"], "camera.up", nonzero=True)
+        fov = r.number(c["fov"], "camera.fov", gt=0, lt=180)
+        width, height = r.integer(c["width"], "camera.width", ge=1), r.integer(c["height"], "camera.height", ge=1)
+        forward = look_at - eye
+        if not np.any(forward != 0):
+            raise r.fail("camera.look_at", "must differ from camera.eye")
+        f = forward / np.linalg.norm(forward)
+        u = up / np.linalg.norm(up)
+        if np.linalg.norm(np.cross(f, u)) < 1e-9:
+            raise r.fail("camera.up", "must not be parallel to the viewing direction (look_at - eye)")
+        return Camera(eye, look_at, up, fov, width, height)
+
+    def settings(self, s: Any, points: np.ndarray) -> Settings:
+        r = self.r
+        s = r.object(s, "render", ("spp", "sampler", "seed", "max_depth", "epsilon"))
+        spp = r.integer(s.get("spp", 1), "render.spp", ge=1)
+        if "sampler" in s:
+            sampler = r.string(s["sampler"], "render.sampler", SAMPLERS)
+            problem = sampler_problem(sampler, spp)
+            if problem:
+                raise r.fail("render.sampler", problem)
+        else:
+            sampler = default_sampler(spp)
+        seed = r.integer(s.get("seed", 0), "render.seed", ge=0)
+        max_depth = r.integer(s.get("max_depth", 4), "render.max_depth", ge=0)
+        if "epsilon" in s:
+            epsilon = r.number(s["epsilon"], "render.epsilon", gt=0)
+        else:
+            diag = float(np.linalg.norm(points.max(0) - points.min(0)))
+            epsilon = 1e-4 * diag if diag > 0 else 1e-4
+        return Settings(spp, sampler, seed, max_depth, epsilon)
+
+    def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        r = self.r
+        if not isinstance(mats, dict):
+            raise r.fail("materials", "expected an object from material names to materials")
+        names, fresnel = [], []
+        for name, m in mats.items():
+            if name.startswith("_"):
+                continue
+            field = f"materials.{name}"
+            if not name or any(ch in name for ch in ".[]"):
+                raise r.fail(field, "a material name must be non-empty and contain no '.', '[' or ']'")
+            m = r.object(m, field, MATERIAL_FIELDS + ("fresnel",))
+            for key in COLOR_FIELDS:
+                params[f"{name}.{key}"] = r.color(m.get(key, 0.0), f"{field}.{key}")
+            params[f"{name}.p"] = np.asarray(r.number(m.get("p", 1.0), f"{field}.p", gt=0))
+            params[f"{name}.eta"] = np.asarray(r.number(m.get("eta", 1.0), f"{field}.eta", gt=0))
+            default = "exact" if "eta" in m else "none"
+            fresnel.append(r.string(m.get("fresnel", default), f"{field}.fresnel", FRESNEL))
+            names.append(name)
+        return tuple(names), tuple(fresnel)
+
+    def shapes(self, shapes: Any, index: dict[str, int]):
+        r = self.r
+        if not isinstance(shapes, list):
+            raise r.fail("shapes", "expected a list of shapes")
+        sph = {"center": [], "radius": [], "material": []}
+        pln = {"point": [], "normal": [], "material": []}
+        pat = {"v0": [], "e1": [], "e2": [], "normals": [], "quad": [], "material": []}
+        points = []
+        keys = {
+            "sphere": ("center", "radius"),
+            "plane": ("point", "normal"),
+            "quad": ("corner", "edge1", "edge2"),
+            "triangle": ("vertices",),
+            "mesh": (),
+        }
+        for k, s in enumerate(shapes):
+            field = f"shapes[{k}]"
+            if not isinstance(s, dict):
+                raise r.fail(field, "expected an object")
+            kind = r.string(s.get("type"), f"{field}.type", tuple(keys)) if "type" in s else None
+            if kind is None:
+                raise r.fail(f"{field}.type", "missing required field")
+            allowed = ("type", "material") + keys[kind]
+            if kind == "mesh":
+                allowed += ("file", "vertices", "faces", "transform", "smooth")
+            s = r.object(s, field, allowed, required=("type", "material") + keys[kind])
+            mname = r.string(s["material"], f"{field}.material")
+            if mname not in index:
+                known = ", ".join(index) or "none defined"
+                raise r.fail(f"{field}.material", f"unknown material {mname!r} (known: {known})")
+            mat = index[mname]
+            if kind == "sphere":
+                c = r.vector(s["center"], f"{field}.center")
+                rad = r.number(s["radius"], f"{field}.radius", gt=0)
+                sph["center"].append(c), sph["radius"].append(rad), sph["material"].append(mat)
+                points += [c - rad, c + rad]
+            elif kind == "plane":
+                p = r.vector(s["point"], f"{field}.point")
+                n = r.vector(s["normal"], f"{field}.normal", nonzero=True)
+                pln["point"].append(p), pln["normal"].append(n / np.linalg.norm(n)), pln["material"].append(mat)
+            elif kind in ("quad", "triangle"):
+                if kind == "quad":
+                    v0 = r.vector(s["corner"], f"{field}.corner")
+                    e1 = r.vector(s["edge1"], f"{field}.edge1")
+                    e2 = r.vector(s["edge2"], f"{field}.edge2")
+                    points += [v0, v0 + e1, v0 + e2, v0 + e1 + e2]
+                else:
+                    vs = s["vertices"]
+                    if not isinstance(vs, list) or len(vs) != 3:
+                        raise r.fail(f"{field}.vertices", "expected a list of three points")
+                    a, b, c = (r.vector(v, f"{field}.vertices[{i}]") for i, v in enumerate(vs))
+                    v0, e1, e2 = a, b - a, c - a
+                    points += [a, b, c]
+                n = np.cross(e1, e2)
+                ln = np.linalg.norm(n)
+                if not ln > 0 or not np.isfinite(ln):
+                    what = "edge1 and edge2 are parallel" if kind == "quad" else "the vertices are collinear"
+                    raise r.fail(field, f"degenerate {kind}: {what}, so it has no area and no normal")
+                self._add_patches(pat, v0[None], e1[None], e2[None], np.repeat((n / ln)[None, None], 3, 1),
+                                  kind == "quad", mat)
+            else:
+                v, f, normals = load_mesh(s, field, r, self.base_dir)
+                a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+                self._add_patches(pat, a, b - a, c - a, normals, False, mat)
+                points += [v.min(0), v.max(0)]
+        spheres = planes = patches = None
+        if sph["radius"]:
+            spheres = Spheres(np.array(sph["center"]), np.array(sph["radius"]), np.array(sph["material"], np.int32))
+        if pln["material"]:
+            planes = Planes(np.array(pln["point"]), np.array(pln["normal"]), np.array(pln["material"], np.int32))
+        if pat["material"]:
+            patches = Patches(*(np.concatenate(pat[k]) for k in ("v0", "e1", "e2", "normals")),
+                              np.concatenate(pat["quad"]), np.concatenate(pat["material"]).astype(np.int32))
+        return spheres, planes, patches, points
+
+    @staticmethod
+    def _add_patches(pat, v0, e1, e2, normals, quad, mat):
+        n = len(v0)
+        pat["v0"].append(v0), pat["e1"].append(e1), pat["e2"].append(e2), pat["normals"].append(normals)
+        pat["quad"].append(np.full(n, quad)), pat["material"].append(np.full(n, mat))
+
+    def lights(self, lights: Any, params: dict) -> Lights:
+        r = self.r
+        if not isinstance(lights, list):
+            raise r.fail("lights", "expected a list of lights")
+        pos, dirs, ppaths, dpaths = [], [], [], []
+        for k, light in enumerate(lights):
+            field = f"lights[{k}]"
+            if not isinstance(light, dict):
+                raise r.fail(field, "expected an object")
+            if "type" not in light:
+                raise r.fail(f"{field}.type", "missing required field")
+            kind = r.string(light["type"], f"{field}.type", ("point", "directional"))
+            if kind == "point":
+                light = r.object(light, field, ("type", "position", "power"), required=("position", "power"))
+                pos.append(r.vector(light["position"], f"{field}.position"))
+                params[f"{field}.power"] = r.color(light["power"], f"{field}.power")
+                ppaths.append(f"{field}.power")
+            else:
+                light = r.object(light, field, ("type", "direction", "irradiance"), required=("direction", "irradiance"))
+                d = r.vector(light["direction"], f"{field}.direction", nonzero=True)
+                dirs.append(d / np.linalg.norm(d))
+                params[f"{field}.irradiance"] = r.color(light["irradiance"], f"{field}.irradiance")
+                dpaths.append(f"{field}.irradiance")
+        return Lights(np.array(pos).reshape(-1, 3), np.array(dirs).reshape(-1, 3), tuple(ppaths), tuple(dpaths))
+
+
+def default_sampler(spp: int) -> str:
+    """``center`` for 1 sample, ``stratified`` for a perfect square, else ``random``."""
+    if spp == 1:
+        return "center"
+    return "stratified" if math.isqrt(spp) ** 2 == spp else "random"
+
+
+def sampler_problem(sampler: str, spp: int) -> str | None:
+    """Why ``sampler`` cannot take ``spp`` samples per pixel, or None."""
+    if sampler == "center" and spp != 1:
+        return f"'center' takes exactly 1 sample per pixel, got spp {spp}"
+    if sampler in ("grid", "stratified") and math.isqrt(spp) ** 2 != spp:
+        return f"{sampler!r} needs spp to be a perfect square (n*n), got {spp}"
+    return None

@@ -1,0 +1,111 @@
+"""Triangle meshes: loading with trimesh, transforms, flat and smooth shading normals."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .._validate import Reader
+
+
+def rotation(axis: np.ndarray, degrees: float) -> np.ndarray:
+    """Right-hand-rule rotation by ``degrees`` about ``axis`` (need not be unit), 3x3."""
+    a = axis / np.linalg.norm(axis)
+    th = np.radians(degrees)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
+
+
+def _transform(t, field: str, r: Reader) -> np.ndarray:
+    """The 4x4 matrix of a mesh ``transform`` block (scale, then rotate, then translate; or ``matrix``)."""
+    t = r.object(t, field, ("scale", "rotate", "translate", "matrix"))
+    if "matrix" in t:
+        if len(t) > 1:
+            raise r.fail(field, "give either 'matrix' or scale/rotate/translate, not both")
+        m = r.array(t["matrix"], f"{field}.matrix", 4)
+        if m.shape != (4, 4):
+            raise r.fail(f"{field}.matrix", f"expected 4 rows of 4 numbers, got {m.shape[0]} rows")
+        if not np.array_equal(m[3], [0, 0, 0, 1]):
+            raise r.fail(f"{field}.matrix", "the last row must be [0, 0, 0, 1]")
+        if abs(np.linalg.det(m[:3, :3])) < 1e-300:
+            raise r.fail(f"{field}.matrix", "is singular")
+        return m
+    m = np.eye(4)
+    if "scale" in t:
+        s = t["scale"]
+        if isinstance(s, (list, tuple)):
+            s = r.vector(s, f"{field}.scale")
+        else:
+            s = np.full(3, r.number(s, f"{field}.scale"))
+        if np.any(s == 0):
+            raise r.fail(f"{field}.scale", "must be non-zero")
+        m = np.diag(np.append(s, 1.0)) @ m
+    if "rotate" in t:
+        rot = r.vector(t["rotate"], f"{field}.rotate", 4)
+        if not np.any(rot[:3] != 0):
+            raise r.fail(f"{field}.rotate", "the axis (first three numbers) must not be zero")
+        rm = np.eye(4)
+        rm[:3, :3] = rotation(rot[:3], rot[3])
+        m = rm @ m
+    if "translate" in t:
+        tm = np.eye(4)
+        tm[:3, 3] = r.vector(t["translate"], f"{field}.translate")
+        m = tm @ m
+    return m
+
+
+def _read_file(path: str, field: str, r: Reader):
+    import trimesh
+
+    if not os.path.isfile(path):
+        raise r.fail(f"{field}.file", f"mesh file not found: {path}")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as e:  # trimesh raises many types for bad files
+        raise r.fail(f"{field}.file", f"cannot load mesh {path}: {type(e).__name__}: {e}") from None
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise r.fail(f"{field}.file", f"{path} holds no triangle mesh")
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), path
+
+
+def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
+    """Vertices (transformed), faces and per-corner shading normals (F x 3 x 3) of a ``mesh`` shape."""
+    import trimesh
+
+    has_file = "file" in s
+    if has_file == ("vertices" in s or "faces" in s):
+        raise r.fail(field, "a mesh needs either 'file' or both 'vertices' and 'faces'")
+    if has_file:
+        name = r.string(s["file"], f"{field}.file")
+        v, f, where = _read_file(os.path.join(base_dir, name), field, r)
+    else:
+        for key in ("vertices", "faces"):
+            if key not in s:
+                raise r.fail(f"{field}.{key}", "missing required field")
+        v = r.array(s["vertices"], f"{field}.vertices", 3)
+        f = r.array(s["faces"], f"{field}.faces", 3, integer=True)
+        where = None
+    label = f"{field}.file" if where else f"{field}.faces"
+    if len(f) == 0 or len(v) == 0:
+        raise r.fail(label, f"empty mesh{' in ' + where if where else ''}: no faces")
+    if not np.all(np.isfinite(v)):
+        raise r.fail(f"{field}.file" if where else f"{field}.vertices", "non-finite vertex coordinates")
+    if f.min() < 0 or f.max() >= len(v):
+        bad = int(np.argwhere((f < 0) | (f >= len(v)))[0, 0])
+        raise r.fail(label, f"face {bad} indexes a vertex out of range (there are {len(v)} vertices)")
+    if "transform" in s:
+        m = _transform(s["transform"], f"{field}.transform", r)
+        v = v @ m[:3, :3].T + m[:3, 3]
+    smooth = r.boolean(s.get("smooth", False), f"{field}.smooth")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    fn = np.cross(b - a, c - a)
+    ln = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.divide(fn, ln, out=np.zeros_like(fn), where=ln > 0)
+    if smooth:
+        mesh = trimesh.Trimesh(v, f, process=False)
+        vn = np.asarray(mesh.vertex_normals, np.float64)
+        normals = vn[f]
+    else:
+        normals = np.repeat(fn[:, None], 3, axis=1)
+    return v, f, normals
