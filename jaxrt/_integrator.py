@@ -158,10 +158,11 @@ def _concat(children):
 
 
 def _compact(rays: Rays, capacity: int):
-    """Keep the live rays, in order, in ``capacity`` slots; return them and the weight dropped."""
+    """Keep the live rays, in order, in exactly ``capacity`` slots (dead rays fill the rest);
+    return them and the path weight of the live rays that did not fit."""
     n = rays.alive.shape[0]
     if capacity >= n:
-        return rays, jnp.zeros((), rays.w.dtype)
+        return _pad(rays, capacity), jnp.zeros((), rays.w.dtype)
     (idx,) = jnp.nonzero(rays.alive, size=capacity, fill_value=0)
     count = jnp.cumsum(rays.alive)
     kept = jnp.arange(capacity) < count[-1]
@@ -187,24 +188,63 @@ def _sample_branch(children, key):
                 pick(refl.alive, refr.alive))
 
 
+def _next_level(plan: Plan, children, key):
+    """The next level's rays from a level's candidate children, and the path weight dropped."""
+    zero = jnp.zeros((), children[0].w.dtype)
+    if len(children) == 1:
+        return children[0], zero
+    if plan.branching == "tree":
+        return _concat(children), zero
+    if plan.branching == "wavefront":
+        return _compact(_concat(children), plan.capacity)
+    return _sample_branch(children, key), zero
+
+
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key):
-    """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits."""
+    """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits.
+
+    Levels whose ray batches have the same size (all levels after the first, except in the
+    exact tree) run as one ``lax.scan``, so compile time does not grow with ``max_depth``;
+    the exact tree is unrolled, its batches doubling per level.
+    """
     radiance = jnp.zeros((rays.o.shape[0], 3), rays.o.dtype)
     dropped = jnp.zeros((), rays.o.dtype)
-    for depth in range(plan.max_depth + 1):
-        tmin = 0.0 if depth == 0 else plan.epsilon
-        step = jax.checkpoint(lambda s, m, p, r, k, depth=depth, tmin=tmin: _level(plan, s, m, p, r, tmin, depth, k))
-        contrib, children = step(scene, mats, params, rays, jax.random.fold_in(key, depth))
+
+    def level(rays, radiance, depth, key, last, first=False):
+        tmin = 0.0 if first else plan.epsilon
+        body = lambda s, m, p, r, k: _level(plan, s, m, p, r, tmin, plan.max_depth if last else 0, k)
+        contrib, children = jax.checkpoint(body)(scene, mats, params, rays, jax.random.fold_in(key, depth))
         radiance = radiance.at[rays.sample].add(contrib)
-        if not children:
-            break
-        if len(children) == 1:
-            rays = children[0]
-        elif plan.branching == "tree":
-            rays = _concat(children)
-        elif plan.branching == "wavefront":
-            rays, lost = _compact(_concat(children), plan.capacity)
+        if last:
+            return None, radiance, jnp.zeros((), radiance.dtype)
+        nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth))
+        return nxt, radiance, lost
+
+    branches = plan.mirror or plan.refract
+    if plan.max_depth == 0 or not branches:
+        return level(rays, radiance, 0, key, True, first=True)[1], dropped
+    rays, radiance, lost = level(rays, radiance, 0, key, False, first=True)
+    dropped = dropped + lost
+    inner = plan.max_depth - 1  # levels 1 .. max_depth-1 make children; level max_depth does not
+    if plan.branching == "tree" and plan.mirror and plan.refract:
+        for depth in range(1, plan.max_depth):
+            rays, radiance, lost = level(rays, radiance, depth, key, False)
             dropped = dropped + lost
-        else:
-            rays = _sample_branch(children, jax.random.fold_in(key, 1000 + depth))
+    elif inner > 0:
+        def step(carry, depth):
+            rays, radiance, dropped = carry
+            rays, radiance, lost = level(rays, radiance, depth, key, False)
+            return (rays, radiance, dropped + lost), None
+
+        (rays, radiance, dropped), _ = jax.lax.scan(step, (rays, radiance, dropped), jnp.arange(1, plan.max_depth))
+    radiance = level(rays, radiance, plan.max_depth, key, True)[1]
     return radiance, dropped
+
+
+def _pad(rays: Rays, size: int) -> Rays:
+    """Append dead rays up to ``size``."""
+    n = rays.alive.shape[0]
+    if n >= size:
+        return rays
+    pad = lambda a: jnp.concatenate([a, jnp.zeros((size - n,) + a.shape[1:], a.dtype)])
+    return Rays(*(pad(a) for a in rays))

@@ -1,0 +1,95 @@
+"""``jaxrt render SCENE.json -o OUT.exr`` (and ``jaxrt bench``, later)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from importlib import resources
+
+
+def default_scene_path() -> str:
+    """Path of the scene bundled with the package."""
+    return str(resources.files("jaxrt") / "scenes" / "default.json")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxrt", description="Differentiable Whitted ray tracer in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("render", help="render a scene file to an image (.exr or .png)")
+    r.add_argument("scene", help="scene file (JSON, format 1); 'default' for the bundled scene")
+    r.add_argument("-o", "--output", required=True, help="output image, .exr (linear float32) or .png (sRGB)")
+    r.add_argument("--spp", type=int, help="samples per pixel (overrides the scene)")
+    r.add_argument("--max-depth", type=int, help="reflection/refraction bounces (overrides the scene)")
+    r.add_argument("--sampler", choices=("center", "grid", "stratified", "random"))
+    r.add_argument("--seed", type=int)
+    r.add_argument("--fresnel", choices=("none", "exact", "schlick"), help="force one Fresnel model everywhere")
+    r.add_argument("--branching", choices=("wavefront", "tree", "sample"), help="recursion mode (default wavefront)")
+    r.add_argument("--capacity", type=float, help="wavefront rays per level, as a multiple of the camera rays")
+    r.add_argument("--x64", action="store_true", help="render in float64")
+    return p
+
+
+def _fail(message: str) -> int:
+    print(f"jaxrt: error: {message}", file=sys.stderr)
+    return 2
+
+
+def render_command(args) -> int:
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    import jax
+    import numpy as np
+
+    import jaxrt
+
+    path = default_scene_path() if args.scene == "default" else args.scene
+    try:
+        scene = jaxrt.load_scene(path)
+    except jaxrt.SceneError as e:
+        return _fail(str(e))
+    out_dir = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(out_dir):
+        return _fail(f"{args.output}: output folder {out_dir} does not exist")
+    if os.path.splitext(args.output)[1].lower() not in (".exr", ".png"):
+        return _fail(f"{args.output}: output must end in .exr or .png")
+    kw = dict(spp=args.spp, max_depth=args.max_depth, sampler=args.sampler, seed=args.seed, fresnel=args.fresnel,
+              branching=args.branching, capacity=args.capacity)
+    try:
+        t0 = time.perf_counter()
+        image, info = jaxrt.render(scene, return_info=True, **kw)
+        image.block_until_ready()
+        t1 = time.perf_counter()
+        image, info = jaxrt.render(scene, return_info=True, **kw)
+        image.block_until_ready()
+        t2 = time.perf_counter()
+    except ValueError as e:
+        return _fail(f"{path}: {e}")
+    cam = scene.camera
+    first, steady = t1 - t0, t2 - t1
+    print(f"{path}: {cam.width}x{cam.height}, {jax.numpy.dtype(jax.numpy.result_type(float)).name}")
+    print(f"compile time {max(first - steady, 0.0):.2f} s, render time {steady * 1e3:.1f} ms")
+    dropped = float(info["dropped_weight"])
+    if dropped > 0:
+        print(f"warning: the wavefront capacity dropped {dropped:.3g} of path weight per sample; "
+              "raise --capacity or use --branching tree for the exact image", file=sys.stderr)
+    img = np.asarray(image)
+    if not np.all(np.isfinite(img)):
+        return _fail("the render has non-finite pixels (please report this as a bug)")
+    jaxrt.save_image(args.output, img)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "render":
+        return render_command(args)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
