@@ -16,6 +16,7 @@ from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
 from ._scene import FRESNEL, SAMPLERS, Scene, default_sampler, sampler_problem
 
+DEFAULT_CAPACITY = 2.0  # wavefront rays per level per camera ray: level 1 is always exact
 _PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>[0-2])\])?$")
 
 
@@ -78,14 +79,15 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     if fresnel is not None and fresnel not in FRESNEL:
         raise ValueError(f"fresnel must be one of {FRESNEL}, got {fresnel!r}")
     names = scene.materials
-    fres = tuple(fresnel or f for f in scene.fresnel)
+    # the override swaps the Fresnel model of the materials that have one ("none" turns it off)
+    fres = tuple(f if fresnel is None or f == "none" else fresnel for f in scene.fresnel)
     has_shapes = any(g is not None for g in (scene.geometry.spheres, scene.geometry.planes, scene.geometry.patches))
     lights = scene.lights.count > 0 and has_shapes
     any_rho = any(live(f"{m}.rho") for m in names)
     can_reflect = tuple(depth > 0 and live(f"{m}.rho_r") for m in names)
     can_refract = tuple(depth > 0 and live(f"{m}.rho_t") for m in names)
     n0 = scene.camera.width * scene.camera.height * spp
-    cap = n0 if capacity is None else int(np.ceil(capacity * n0))
+    cap = int(np.ceil((DEFAULT_CAPACITY if capacity is None else capacity) * n0))
     return Plan(
         spp=spp, sampler=sampler, max_depth=depth, epsilon=float(s.epsilon), branching=branching,
         capacity=max(cap, 1),
@@ -135,7 +137,8 @@ def _on_device(scene: Scene, dtype) -> Scene:
     key = (id(scene), np.dtype(dtype).name)
     hit = _device_scenes.get(key)
     if hit is None or hit[0]() is not scene:
-        dev = _cast(scene, dtype)
+        with jax.ensure_compile_time_eval():  # concrete arrays even when render() is traced (jit, grad)
+            dev = _cast(scene, dtype)
         ref = weakref.ref(scene, lambda _, key=key: _device_scenes.pop(key, None))
         _device_scenes[key] = hit = (ref, dev)
     return hit[1]
@@ -150,10 +153,11 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     ``params`` (possibly partial, paths as in :func:`parameters`, single channels as
     ``"floor.rho[0]"``) overrides the scene's values; every parameter named there keeps its
     term in the program even at value 0, so it can be differentiated. ``spp``, ``max_depth``,
-    ``sampler`` and ``seed`` override the scene's render settings. ``fresnel`` forces one
-    Fresnel model on every material, ``branching`` is ``"wavefront"`` (default), ``"tree"``
+    ``sampler`` and ``seed`` override the scene's render settings. ``fresnel`` swaps the
+    Fresnel model (``"exact"`` or ``"schlick"``) of every material that has one, or turns
+    Fresnel weighting off (``"none"``). ``branching`` is ``"wavefront"`` (default), ``"tree"``
     or ``"sample"`` and ``capacity`` is the wavefront's rays per level as a multiple of the
-    camera rays (default 1). With ``return_info`` the result is ``(image, info)`` where
+    camera rays (default 2, so the first bounce is always exact). With ``return_info`` the result is ``(image, info)`` where
     ``info["dropped_weight"]`` is the mean path weight per sample lost to the capacity.
 
     Differentiable in ``params`` with ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and friends.

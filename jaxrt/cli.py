@@ -24,10 +24,21 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--max-depth", type=int, help="reflection/refraction bounces (overrides the scene)")
     r.add_argument("--sampler", choices=("center", "grid", "stratified", "random"))
     r.add_argument("--seed", type=int)
-    r.add_argument("--fresnel", choices=("none", "exact", "schlick"), help="force one Fresnel model everywhere")
+    r.add_argument("--fresnel", choices=("none", "exact", "schlick"), help="swap the Fresnel model of materials that have one (none: off)")
     r.add_argument("--branching", choices=("wavefront", "tree", "sample"), help="recursion mode (default wavefront)")
     r.add_argument("--capacity", type=float, help="wavefront rays per level, as a multiple of the camera rays")
     r.add_argument("--x64", action="store_true", help="render in float64")
+    b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
+    b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
+    b.add_argument("--out", default="bench_out", help="folder for bench.md, bench.csv and pareto.png")
+    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching",
+                   help="comma-separated knobs: spp, depth, precision, fresnel, branching")
+    b.add_argument("--size", help="override the camera size, WIDTHxHEIGHT (e.g. 160x120)")
+    b.add_argument("--spps", default="1,4,16,64", help="samples per pixel to sweep")
+    b.add_argument("--depths", default="0-8", help="max_depth range to sweep, LO-HI")
+    b.add_argument("--ref-spp", type=int, default=256, help="reference samples per pixel (float64)")
+    b.add_argument("--ref-depth", type=int, default=10, help="reference max_depth")
+    b.add_argument("--repeats", type=int, default=3, help="timed calls per setting (median)")
     return p
 
 
@@ -84,10 +95,62 @@ def render_command(args) -> int:
     return 0
 
 
+def _load_doc_scene(path: str, size: str | None):
+    """Load a scene, optionally with another camera size (the document is edited, not the file)."""
+    import json
+
+    import jaxrt
+
+    if not size:
+        return jaxrt.load_scene(path)
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise jaxrt.SceneError(path, "--size", f"expected WIDTHxHEIGHT, got {size!r}") from None
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError):
+        return jaxrt.load_scene(path)  # raises the loader's own error
+    if isinstance(doc, dict) and isinstance(doc.get("camera"), dict):
+        doc["camera"] = dict(doc["camera"], width=w, height=h)
+    return jaxrt.scene_from_dict(doc, base_dir=os.path.dirname(os.path.abspath(path)), file=path)
+
+
+def bench_command(args) -> int:
+    import jaxrt
+    from jaxrt import _bench
+
+    path = default_scene_path() if args.scene == "default" else args.scene
+    try:
+        scene = _load_doc_scene(path, args.size)
+        lo, hi = (int(x) for x in args.depths.split("-"))
+        spps = tuple(int(x) for x in args.spps.split(","))
+    except jaxrt.SceneError as e:
+        return _fail(str(e))
+    except ValueError:
+        return _fail(f"--depths must be LO-HI and --spps a comma-separated list, got {args.depths!r}, {args.spps!r}")
+    sweeps = tuple(x.strip() for x in args.sweep.split(",") if x.strip())
+    unknown = [x for x in sweeps if x not in _bench.SWEEPS]
+    if unknown:
+        return _fail(f"--sweep: unknown knob(s) {', '.join(unknown)} (known: {', '.join(_bench.SWEEPS)})")
+    cam = scene.camera
+    print(f"{path}: {cam.width}x{cam.height}; reference: float64, spp {args.ref_spp}, depth {args.ref_depth}")
+    t0 = time.perf_counter()
+    ref = _bench.reference(scene, spp=args.ref_spp, max_depth=args.ref_depth)
+    print(f"reference rendered in {time.perf_counter() - t0:.1f} s")
+    rows = _bench.sweep(scene, sweeps=sweeps, ref=ref, repeats=args.repeats, spps=spps, depths=range(lo, hi + 1))
+    paths = _bench.write(rows, args.out, title=f"jaxrt bench: {os.path.basename(path)} at {cam.width}x{cam.height}")
+    print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "render":
         return render_command(args)
+    if args.command == "bench":
+        return bench_command(args)
     return 2
 
 

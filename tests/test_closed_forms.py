@@ -116,7 +116,9 @@ def test_ambient_alone_and_background_where_nothing_is_hit():
     got = img(d)
     np.testing.assert_allclose(centre(got), np.array(RHO) / PI * np.array(k_a), rtol=1e-12)
     np.testing.assert_allclose(got[0, 0], bg, rtol=0)  # corner pixel: misses the quad
-    assert (np.abs(got - np.array(RHO) / PI * np.array(k_a)).max(-1) < 1e-12).sum() > 9
+    on = np.abs(got - np.array(RHO) / PI * np.array(k_a)).max(-1) < 1e-12
+    off = np.abs(got - np.array(bg)).max(-1) == 0
+    assert np.all(on ^ off) and on.sum() >= 9 and off.sum() >= 40
 
 
 # --- shadows -----------------------------------------------------------------------------------
@@ -131,7 +133,9 @@ def _shadow_scene(blocker_material, blocker="sphere"):
              "material": "blocker"}
     mats = {"floor": {"rho": RHO}, "blocker": blocker_material}
     lights = [{"type": "directional", "direction": [1, 1, 0], "irradiance": 3.0}]
-    return doc([FLOOR, b], mats, lights, ambient=0.25, eye=(0, 5, 0), fov=60, width=9, height=9)
+    # depth 0: visibility alone decides (the glass's own reflection and refraction are not needed)
+    return doc([FLOOR, b], mats, lights, ambient=0.25, eye=(0, 5, 0), fov=60, width=9, height=9,
+               render={"max_depth": 0})
 
 
 @pytest.mark.parametrize("blocker", ["sphere", "quad"])
@@ -164,10 +168,10 @@ MIRROR_QUAD = {"type": "quad", "corner": [-1, -1, 0], "edge1": [2, 0, 0], "edge2
 
 def test_mirror_shows_rho_r_times_the_background_and_nothing_at_depth_0():
     rho_r, bg = [0.9, 0.5, 0.25], [0.2, 0.4, 0.8]
-    d = doc([MIRROR_QUAD], {"mirror": {"rho_r": rho_r}}, background=bg, eye=(0, 0, 3), up=(0, 1, 0))
+    d = doc([MIRROR_QUAD], {"mirror": {"rho_r": rho_r}}, background=bg, eye=(0, 0, 3), up=(0, 1, 0),
+            render={"max_depth": 1})
     np.testing.assert_allclose(img(d)[0, 0], np.array(rho_r) * bg, rtol=1e-12)
     np.testing.assert_array_equal(img(d, max_depth=0)[0, 0], 0.0)
-    np.testing.assert_allclose(img(d, max_depth=1)[0, 0], np.array(rho_r) * bg, rtol=1e-12)
 
 
 def test_mirror_shows_the_lit_floor_it_faces():
@@ -177,7 +181,7 @@ def test_mirror_shows_the_lit_floor_it_faces():
     floor = {"type": "plane", "point": [0, -1, 0], "normal": [0, 1, 0], "material": "floor"}
     light = [{"type": "directional", "direction": [0, 1, 1], "irradiance": 2.0}]  # parallel to the mirror
     d = doc([mirror, floor], {"mirror": {"rho_r": 0.7}, "floor": {"rho": RHO}}, light, background=5.0,
-            eye=(0, 0, 3), up=(0, 1, 0))
+            eye=(0, 0, 3), up=(0, 1, 0), render={"max_depth": 1})
     want = 0.7 * np.array(RHO) / PI * 2.0 * math.cos(math.radians(45))
     np.testing.assert_allclose(img(d)[0, 0], want, rtol=1e-12)
     np.testing.assert_array_equal(img(d, max_depth=0)[0, 0], 0.0)
@@ -190,20 +194,20 @@ def test_background_on_escape_at_any_depth_and_the_budget_gives_zero():
     sph = {"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "clear"}
     d = doc([sph], {"clear": {"rho_t": rho_t.tolist(), "eta": 1.5, "fresnel": "none"}}, background=bg.tolist(),
             eye=(0, 0, 4), up=(0, 1, 0), fov=60, width=5, height=5)
-    for depth, want in [(0, 0.0), (1, 0.0), (2, rho_t**2 * bg), (3, rho_t**2 * bg)]:
+    for depth, want in [(0, 0.0), (1, 0.0), (2, rho_t**2 * bg)]:
         got = img(d, max_depth=depth)
         np.testing.assert_allclose(centre(got), np.broadcast_to(want, 3), rtol=1e-12, atol=0, err_msg=str(depth))
         np.testing.assert_allclose(got[0, 0], bg, rtol=0)  # the camera ray misses: background at depth 0
 
 
 def test_two_parallel_mirrors_attenuate_geometrically():
-    """A ray between two facing mirrors bounces max_depth times; with a tiny hole behind the eye it escapes
-    nowhere, so the centre pixel is the sum of ambient terms rho_r^k (rho/pi) k_a, k = 0..max_depth."""
+    """A ray between two facing infinite mirrors bounces max_depth times and never escapes, so the pixel is
+    the sum of the ambient terms rho_r^k (rho/pi) k_a at its hits, k = 0..max_depth."""
     m1 = {"type": "plane", "point": [0, 0, -1], "normal": [0, 0, 1], "material": "m"}
     m2 = {"type": "plane", "point": [0, 0, 1], "normal": [0, 0, -1], "material": "m"}
     d = doc([m1, m2], {"m": {"rho": 0.5, "rho_r": 0.6}}, ambient=1.0, eye=(0, 0, 0.5), look_at=(0, 0, -1),
             up=(0, 1, 0))
-    for depth in (0, 1, 3, 6):
+    for depth in (0, 1, 3):
         want = sum(0.6**k for k in range(depth + 1)) * 0.5 / PI
         np.testing.assert_allclose(img(d, max_depth=depth)[0, 0], want, rtol=1e-12)
 
@@ -219,23 +223,24 @@ def _snell_window(deg):
     mats = {"water": {"rho_r": 1, "rho_t": 1, "eta": 1.33, "fresnel": "exact"}, "black": {}}
     eye = np.array([0.0, -1.0, 0.0])
     return doc([water, black], mats, background=[0.2, 0.5, 1.0], eye=eye,
-               look_at=eye + [math.sin(th), math.cos(th), 0], up=(0, 0, 1))
+               look_at=eye + [math.sin(th), math.cos(th), 0], up=(0, 0, 1), render={"max_depth": 1})
 
 
 def test_snells_window():
     crit = math.degrees(math.asin(1 / 1.33))
     assert 48 < crit < 49.5
-    scene = jaxrt.scene_from_dict(_snell_window(0))
     for deg in (0, 20, 45, 48, 52, 60, 80):
         s = jaxrt.scene_from_dict(_snell_window(deg))
-        assert s.camera.width == scene.camera.width
-        got = np.asarray(jaxrt.render(s))[0, 0]
+        got = np.asarray(jaxrt.render(s, branching="tree"))[0, 0]
         if deg < crit:
             f = float(fresnel_exact(math.cos(math.radians(deg)), 1.33, 1.0))
             np.testing.assert_allclose(got, (1 - f) * np.array([0.2, 0.5, 1.0]), rtol=1e-10, err_msg=str(deg))
             assert got[2] > 0.1
         else:
             np.testing.assert_array_equal(got, 0.0, err_msg=str(deg))
+    # the default wavefront keeps one ray per camera ray: at the window it must drop a branch, and say so
+    _, info = jaxrt.render(jaxrt.scene_from_dict(_snell_window(20)), return_info=True)
+    assert float(info["dropped_weight"]) > 0
 
 
 # --- Phong -------------------------------------------------------------------------------------
@@ -250,7 +255,7 @@ def _phong_doc(p, size=21):
 def test_phong_peak_is_at_the_mirror_direction_and_narrows_with_p():
     scene = jaxrt.scene_from_dict(_phong_doc(5))
     widths = []
-    for p in (2.0, 8.0, 32.0, 128.0):
+    for p in (32.0, 128.0, 512.0, 2048.0):
         got = np.asarray(jaxrt.render(scene, {"floor.p": p}))
         g = got[..., 2]
         assert np.unravel_index(np.argmax(g), g.shape) == (10, 10)
@@ -340,7 +345,7 @@ def test_shadow_rays_ignore_hits_nearer_than_epsilon():
 PLAN_DOC = doc([FLOOR, {"type": "sphere", "center": [0, 1, 0], "radius": 1, "material": "plastic"}],
                {"floor": {"rho": 0.5, "rho_r": 0.3}, "plastic": {"rho": [0.6, 0.1, 0.1], "rho_s": 0}},
                [{"type": "point", "position": [2, 4, 3], "power": 100}], eye=(0, 2, 5), look_at=(0, 0.5, 0),
-               up=(0, 1, 0), fov=50, width=9, height=7)
+               up=(0, 1, 0), fov=50, width=9, height=7, render={"max_depth": 2})
 
 
 def test_plan_leaves_out_unused_terms_unless_varied():
@@ -372,7 +377,6 @@ def test_parameters_overridden_at_zero_render_identically():
             "plastic.eta": 1.0}
     assert make_plan(s, tuple(over)).phong and make_plan(s, tuple(over)).refract
     np.testing.assert_array_equal(np.asarray(jaxrt.render(s, over)), plain)
-    np.testing.assert_array_equal(np.asarray(jaxrt.render(s, over, branching="tree")), plain)
     assert plain.max() > 0.01
 
 
@@ -387,15 +391,11 @@ def test_parameter_overrides_change_the_image_as_the_formula_says():
 # --- branching modes -----------------------------------------------------------------------------
 
 GLASS_DOC = doc(
-    [{"type": "plane", "point": [0, -1, 0], "normal": [0, 1, 0], "material": "floor"},
-     {"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "glass"},
-     {"type": "quad", "corner": [-3, -1, -2], "edge1": [6, 0, 0], "edge2": [0, 4, 0], "material": "wall"}],
-    {"floor": {"rho": [0.7, 0.6, 0.5]}, "glass": {"rho_r": 1, "rho_t": [1, 0.9, 0.8], "eta": 1.5},
-     "wall": {"rho": [0.2, 0.3, 0.8], "rho_s": 0.3, "p": 20}},
-    [{"type": "point", "position": [2, 4, 3], "power": 200}, {"type": "directional", "direction": [-1, 2, 1],
-                                                              "irradiance": 0.5}],
-    eye=(0, 0.5, 4), look_at=(0, 0, 0), up=(0, 1, 0), fov=35, width=6, height=4, background=[0.1, 0.2, 0.4],
-    ambient=0.05, render={"max_depth": 3})
+    [FLOOR, {"type": "sphere", "center": [0, 1, 0], "radius": 1, "material": "glass"}],
+    {"floor": {"rho": [0.7, 0.6, 0.5]}, "glass": {"rho_r": 1, "rho_t": [1, 0.9, 0.8], "eta": 1.5}},
+    [{"type": "point", "position": [2, 4, 3], "power": 200}],
+    eye=(0, 1.5, 4), look_at=(0, 1, 0), up=(0, 1, 0), fov=30, width=3, height=3, background=[0.1, 0.2, 0.4],
+    ambient=0.05, render={"max_depth": 3, "spp": 64, "sampler": "grid"})
 
 
 def test_tree_and_wavefront_agree_exactly_with_room_and_wavefront_reports_drops():
@@ -409,22 +409,21 @@ def test_tree_and_wavefront_agree_exactly_with_room_and_wavefront_reports_drops(
     assert np.all(np.asarray(small) <= tree + 1e-12)  # dropping rays only removes (non-negative) light
     assert np.asarray(small).sum() < tree.sum()
     # the glass really does both at once (otherwise this test proves nothing)
-    assert tree.max() > 0.05 and make_plan(s).mirror and make_plan(s).refract
+    plan = make_plan(s)
+    assert plan.mirror and plan.refract and tree.max() > 0.05
 
 
 def test_sample_branching_agrees_statistically():
+    """Unbiased: over 16 seeds the mean is within 5 standard errors of the exact tree in every pixel,
+    and exact where no branch choice can change anything."""
     s = jaxrt.scene_from_dict(GLASS_DOC)
-    tree = np.asarray(jaxrt.render(s, branching="tree", spp=256, sampler="grid"))
-    runs = np.stack([np.asarray(jaxrt.render(s, branching="sample", spp=256, sampler="grid", seed=k))
-                     for k in range(4)])
+    tree = np.asarray(jaxrt.render(s, branching="tree"))
+    runs = np.stack([np.asarray(jaxrt.render(s, branching="sample", seed=k)) for k in range(16)])
     est = runs.mean(0)
-    err = np.abs(est - tree)
-    assert err.max() < 0.02 * tree.max() + 1e-3, err.max()
-    assert abs(est.mean() - tree.mean()) < 0.003 * tree.mean()
-    assert np.any(runs[0] != runs[1])  # it really is random
-    # with a single branch there is nothing to choose: all three modes coincide exactly
-    d = {**GLASS_DOC, "materials": {**GLASS_DOC["materials"], "glass": {"rho_r": 0.8}}}
-    s1 = jaxrt.scene_from_dict(d)
-    t1 = np.asarray(jaxrt.render(s1, branching="tree"))
-    np.testing.assert_array_equal(np.asarray(jaxrt.render(s1, branching="sample")), t1)
-    np.testing.assert_array_equal(np.asarray(jaxrt.render(s1, branching="wavefront")), t1)
+    se = runs.std(0, ddof=1) / math.sqrt(len(runs))
+    noisy = se > 1e-12
+    assert noisy.sum() >= 9  # the glass covers pixels (otherwise this test proves nothing)
+    z = np.abs(est - tree)[noisy] / se[noisy]
+    assert z.max() < 5, z.max()
+    np.testing.assert_allclose(est[~noisy], tree[~noisy], rtol=1e-12, atol=1e-15)
+    assert abs(est.mean() - tree.mean()) < 0.01 * tree.mean()

@@ -1,0 +1,219 @@
+"""How sure a fit is (standard errors, conditioning, identifiability) and writing its results.
+
+Standard errors are ``sqrt(diag(sigma^2 (J^T J)^-1))`` with ``J`` the Jacobian of the weighted
+residuals with respect to the parameters *in user units* at the solution (so the chain rule
+through the constraint maps is exact) and ``sigma^2 = RSS / (n - k)`` unless the noise level is
+given. The pseudo-inverse is taken through the SVD of ``J`` (never the normal equations).
+
+Identifiability is judged on scale-free quantities: each parameter's *characteristic change*
+``s_i`` is 10% of its distance from its lower bound (at least 1% of an interval's width), and
+
+* a parameter whose change by ``s_i`` moves no pixel by more than ``WEAK`` of the brightest
+  target value is reported as not identifiable (nothing in the image depends on it);
+* ``J diag(s)`` with a condition number of its ``J^T J`` above ``SINGULAR`` has a direction that the
+  images do not determine; the parameters dominating that direction are named;
+* a standard error above 5 ``s_i`` (half the value) is reported as poorly determined.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ._params import INTERVAL, Component, hint
+
+WEAK = 1e-3
+SINGULAR = 1e8
+
+
+@dataclass
+class Uncertainty:
+    stderr: list
+    cond: Optional[float]
+    cond_scaled: Optional[float]
+    covariance: Optional[list]
+    sigma: Optional[float]
+    warnings: list = field(default_factory=list)
+
+    @classmethod
+    def unknown(cls, k: int) -> "Uncertainty":
+        return cls([None] * k, None, None, None, None, [])
+
+
+def scales(comps: Sequence[Component], x) -> np.ndarray:
+    """The characteristic change of each parameter (10% of its value above its lower bound)."""
+    out = []
+    for c, v in zip(comps, np.asarray(x, np.float64)):
+        lo = c.constraint.lo
+        floor = 0.1 * (c.constraint.hi - lo) if c.constraint.kind == INTERVAL else 1e-12
+        out.append(0.1 * max(v - lo, floor))
+    return np.asarray(out)
+
+
+def _cond(s: np.ndarray) -> Optional[float]:
+    """Condition number of J^T J from the singular values of J (None when singular)."""
+    if s.size == 0 or s[-1] <= s[0] * 1e-150:
+        return None
+    return float((s[0] / s[-1]) ** 2)
+
+
+def uncertainty(ev, comps: Sequence[Component], n_used: int, noise_sigma: Optional[float],
+                targets: Sequence[np.ndarray], sqrtws: Sequence[np.ndarray]) -> Uncertainty:
+    k = len(comps)
+    names = [c.name for c in comps]
+    J, r = np.asarray(ev.J, np.float64), np.asarray(ev.r, np.float64)
+    warnings = []
+    rss = float(r @ r)
+    dof = n_used - k
+    if noise_sigma is not None:
+        sigma = float(noise_sigma)
+    elif dof > 0:
+        sigma = math.sqrt(rss / dof)
+    else:
+        sigma = None
+        warnings.append(f"only {n_used} residuals for {k} unknowns: no standard errors")
+    _, s, vt = np.linalg.svd(J, full_matrices=False)
+    cond = _cond(s)
+    tol = (s[0] if s.size else 0.0) * max(J.shape) * np.finfo(np.float64).eps
+    ok = s > tol
+    stderr = [None] * k
+    cov = None
+    if sigma is not None and s.size and s[0] > 0:
+        v = vt[ok].T
+        c = sigma ** 2 * (v / s[ok] ** 2) @ v.T
+        undetermined = np.any(np.abs(vt[~ok]) > 1e-6, axis=0) if np.any(~ok) else np.zeros(k, bool)
+        stderr = [None if undetermined[i] else float(math.sqrt(max(c[i, i], 0.0))) for i in range(k)]
+        cov = c.tolist()
+
+    # identifiability, scale-free
+    sc = scales(comps, ev.x)
+    ref = max(float(np.max(np.abs(w * t))) for t, w in zip(targets, sqrtws)) or 1.0
+    effect = np.max(np.abs(J), axis=0) * sc if J.size else np.zeros(k)
+    weak = []
+    for i, c in enumerate(comps):
+        if effect[i] < WEAK * ref:
+            weak.append(i)
+            warnings.append(f"{c.name} is not identifiable from these targets: a {sc[i]:.3g} change moves no pixel by "
+                            f"more than {effect[i] / ref:.1e} of the brightest target value ({hint(c.base)})")
+    _, sn, vtn = np.linalg.svd(J * sc, full_matrices=False)
+    cond_scaled = _cond(sn)
+    if k > 1 and (cond_scaled is None or cond_scaled > SINGULAR):
+        weakest = vtn[-1]
+        order = [i for i in np.argsort(-np.abs(weakest)) if abs(weakest[i]) >= 0.3]
+        combo = " ".join(f"{'+' if weakest[i] >= 0 else '-'} {abs(weakest[i]):.2f}*{names[i]}" for i in order)
+        what = "singular" if cond_scaled is None else f"near-singular (condition number {cond_scaled:.2e})"
+        warnings.append(f"J^T J is {what} with each parameter scaled by its characteristic change: the combination "
+                        f"{combo.lstrip('+ ')} is not determined by these targets; "
+                        f"{', '.join(names[i] for i in order)} cannot be told apart")
+    for i, c in enumerate(comps):
+        if i in weak:
+            continue
+        if stderr[i] is not None and stderr[i] > 5 * sc[i]:
+            warnings.append(f"{c.name} is poorly determined: standard error {stderr[i]:.3g} against a value of "
+                            f"{ev.x[i]:.4g}")
+        con = c.constraint
+        width = (con.hi - con.lo) if con.kind == INTERVAL else max(1.0, abs(con.lo))
+        if ev.x[i] - con.lo < 2e-3 * width or (con.kind == INTERVAL and con.hi - ev.x[i] < 2e-3 * width):
+            warnings.append(f"{c.name} = {ev.x[i]:.4g} ended at a bound of {con.describe()}; its standard error "
+                            "there is not meaningful")
+    return Uncertainty(stderr, cond, cond_scaled, cov, sigma, warnings)
+
+
+# ----------------------------------------------------------------------------- output files
+
+
+def atomic_write(path: str, write, suffix: Optional[str] = None) -> None:
+    """Write through a temporary file beside ``path`` and rename, so ``path`` is whole or untouched."""
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix or os.path.splitext(path)[1], dir=d)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str, data: dict) -> None:
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2, allow_nan=False)
+            f.write("\n")
+    atomic_write(path, write)
+
+
+def outputs(result_path: str, views: int) -> dict:
+    """The files written next to RESULT.json: residual images (per view) and the convergence plot."""
+    stem = os.path.splitext(result_path)[0]
+    tag = (lambda i: "") if views == 1 else (lambda i: f"-{i}")
+    return {"residual_exr": [f"{stem}.residual{tag(i)}.exr" for i in range(views)],
+            "residual_png": [f"{stem}.residual{tag(i)}.png" for i in range(views)],
+            "convergence_png": f"{stem}.convergence.png"}
+
+
+def write_residual_images(exr_paths, png_paths, images) -> None:
+    """Signed residuals ``sqrt(w) (render - target)`` as EXR; ``|residual|`` scaled to white at its maximum as PNG."""
+    import jaxrt
+
+    for exr, png, img in zip(exr_paths, png_paths, images):
+        jaxrt.save_image(exr, img)  # atomic
+        a = np.abs(img)
+        top = float(a.max())
+        jaxrt.save_image(png, a / top if top > 0 else a)
+
+
+def plot_convergence(path: str, result, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    loss = np.asarray(result.loss_history, np.float64)
+    grad = np.asarray(result.grad_norm_history, np.float64)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    steps = np.arange(len(loss))
+    tiny = np.finfo(np.float64).tiny
+    ax.semilogy(steps, np.maximum(loss, tiny), "o-", ms=3, color="C0", label="loss 0.5 sum r^2")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (0.5 x sum of squared residuals)")
+    ax2 = ax.twinx()
+    ax2.semilogy(steps, np.maximum(grad, tiny), "s--", ms=3, color="C1", label="gradient norm")
+    ax2.set_ylabel("gradient norm (solver variables)")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right")
+    ax.set_title(title or f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+
+    def write(tmp):
+        fig.savefig(tmp, format="png")
+    try:
+        atomic_write(path, write)
+    finally:
+        plt.close(fig)
+
+
+def table(result, truth: Optional[dict] = None) -> str:
+    """A Markdown table: (true /) initial / recovered / standard error per parameter path."""
+    def fmt(v):
+        if v is None:
+            return "n/a"
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(a) for a in v) + "]"
+        return f"{v:.6g}"
+
+    head = ["parameter"] + (["true"] if truth is not None else []) + ["initial", "recovered", "std. error"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for path in result.recovered:
+        cells = [path] + ([fmt(truth.get(path))] if truth is not None else [])
+        cells += [fmt(result.initial[path]), fmt(result.recovered[path]), fmt(result.stderr[path])]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)

@@ -1,0 +1,332 @@
+"""Residuals ``sqrt(w) (render - target)`` per pixel and channel, and their forward-mode Jacobian.
+
+Two layers, so that compilation is paid once per scene, not once per fit or per solver:
+
+* the *view program* (one per scene content, varied parameter set, padded parameter count and
+  render options): ``x -> (r, J, dropped)`` with ``J = jacfwd(r)``, in user units. It is the
+  expensive program (the whole renderer and its JVP) and it is cached by the scene's content,
+  so fits with other start values, other solvers or other parameters of the same scene reuse it;
+* the *solver residual* ``u -> r(x(u))`` that the optimistix solvers trace: the constraint maps
+  plus a ``jax.pure_callback`` into the view programs, wrapped in a ``jax.custom_jvp`` whose
+  tangent is ``J @ dx``. Solvers therefore compile in about a second and see exactly the
+  forward-mode Jacobian of the renderer.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import itertools
+import math
+import os
+import threading
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxrt
+
+from ._params import Component, FitError, forward
+
+
+# ----------------------------------------------------------------------------- targets
+
+
+def as_list(x, what: str) -> list:
+    if isinstance(x, (list, tuple)):
+        if not x:
+            raise FitError(f"{what} is empty")
+        return list(x)
+    return [x]
+
+
+def load_target(target, name: str, warnings: list[str]) -> np.ndarray:
+    """An array (H, W, 3) or a path (.exr; .png with a warning); a clear one-line error otherwise."""
+    if isinstance(target, (str, os.PathLike)):
+        path = os.fspath(target)
+        ext = os.path.splitext(path)[1].lower()
+        if ext == ".png":
+            warnings.append(f"{path}: PNG is 8-bit sRGB for viewing, not linear radiance; it is decoded to linear, "
+                            "but clipping and quantisation bias the fit (use .exr)")
+        try:
+            return np.asarray(jaxrt.load_image(path), np.float64)
+        except FileNotFoundError as e:
+            raise FitError(str(e)) from None
+        except ValueError as e:
+            raise FitError(str(e)) from None
+    a = np.asarray(target)
+    if a.dtype == object or not np.issubdtype(a.dtype, np.number):
+        raise FitError(f"{name}: expected an image array (height, width, 3) or an image path, got {type(target).__name__}")
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise FitError(f"{name}: expected an image of shape (height, width, 3), got {a.shape}")
+    return a.astype(np.float64)
+
+
+def _per_view(value, count: int, what: str) -> list:
+    if value is None or isinstance(value, bool):
+        return [value] * count
+    if isinstance(value, (list, tuple)):
+        if len(value) != count:
+            raise FitError(f"{what}: expected one entry per target ({count}), got {len(value)}")
+        return list(value)
+    return [value] * count
+
+
+def _broadcast(a, shape, what: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim == 2:
+        a = a[..., None]
+    try:
+        return np.broadcast_to(a, shape)
+    except ValueError:
+        raise FitError(f"{what}: shape {np.shape(a)} does not fit the target's {shape}") from None
+
+
+def prepare_targets(scenes: Sequence[jaxrt.Scene], targets: Sequence[Any], mask, weights,
+                    warnings: list[str]) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
+    """Targets (non-finite pixels set to 0), ``sqrt(weight) * mask`` per view, and the views' names."""
+    names = [os.fspath(t) if isinstance(t, (str, os.PathLike)) else f"targets[{i}]" for i, t in enumerate(targets)]
+    masks = _per_view(mask, len(targets), "mask")
+    wts = _per_view(weights, len(targets), "weights")
+    out_t, out_w = [], []
+    for scene, target, name, m, w in zip(scenes, targets, names, masks, wts):
+        t = load_target(target, name, warnings)
+        cam = scene.camera
+        if t.shape[:2] != (cam.height, cam.width):
+            raise FitError(f"{name}: target is {t.shape[1]}x{t.shape[0]} (width x height) but the camera of "
+                           f"{scene.file or 'the scene'} renders {cam.width}x{cam.height}")
+        finite = np.isfinite(t)
+        bad_pixels = ~np.all(finite, axis=2)
+        if m is None or m is False:
+            keep = np.ones(t.shape, bool)
+            if bad_pixels.any():
+                raise FitError(f"{name}: {int(bad_pixels.sum())} pixel(s) are NaN or infinite; fix the image or "
+                               "mask them (mask=True, or --mask on the command line)")
+        elif m is True:
+            keep = np.broadcast_to(~bad_pixels[..., None], t.shape)
+            if bad_pixels.any():
+                warnings.append(f"{name}: masked {int(bad_pixels.sum())} NaN/infinite pixel(s)")
+        else:
+            keep = _broadcast(np.asarray(m, bool), t.shape, f"mask for {name}")
+            if np.any(keep & ~finite):
+                raise FitError(f"{name}: {int(np.any(keep & ~finite, axis=2).sum())} pixel(s) inside the mask are "
+                               "NaN or infinite")
+        if w is None:
+            sw = np.ones(t.shape)
+        else:
+            w = _broadcast(np.asarray(w, np.float64), t.shape, f"weights for {name}")
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise FitError(f"weights for {name}: weights must be finite and >= 0")
+            sw = np.sqrt(w)
+        sw = np.where(keep, sw, 0.0)
+        if not np.any(sw > 0):
+            raise FitError(f"{name}: no pixel is left to fit (everything is masked or has weight 0)")
+        out_t.append(np.where(finite, t, 0.0))
+        out_w.append(sw)
+    return out_t, out_w, names
+
+
+# ----------------------------------------------------------------------------- view programs
+
+
+class _SceneKey:
+    """A scene, hashed and compared by content (its pytree structure and array bytes)."""
+
+    def __init__(self, scene: jaxrt.Scene):
+        leaves, treedef = jax.tree_util.tree_flatten(scene)
+        h = hashlib.sha256()
+        for leaf in leaves:
+            a = np.ascontiguousarray(np.asarray(leaf))
+            h.update(f"{a.shape}{a.dtype.str}".encode())
+            h.update(a.tobytes())
+        self.scene = scene
+        self.key = (treedef, h.hexdigest())
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _SceneKey) and self.key == other.key
+
+
+@dataclass(frozen=True)
+class ViewLayout:
+    """Where each varied parameter of one scene lives in a flat vector (plus one dummy slot at the end)."""
+
+    names: tuple[str, ...]
+    offsets: tuple[int, ...]
+    shapes: tuple[tuple[int, ...], ...]
+
+    @property
+    def size(self) -> int:
+        return sum(math.prod(s) for s in self.shapes) + 1
+
+
+def view_layout(scene: jaxrt.Scene, comps: Sequence[Component]) -> tuple[ViewLayout, np.ndarray, np.ndarray]:
+    """The layout, the flat start vector and the slot of each component.
+
+    The varied set is every parameter that is non-zero in the scene plus the fitted ones: it
+    gives the same program structure as varying the fitted ones alone (a non-zero term is
+    always kept), and the same program for every choice of fitted parameters.
+    """
+    fitted = {c.base for c in comps}
+    names, offsets, shapes, base = [], [], [], []
+    off = 0
+    for name, value in scene.params.items():
+        value = np.asarray(value, np.float64)
+        if name in fitted or np.any(value != 0):
+            names.append(name), offsets.append(off), shapes.append(value.shape), base.append(value.ravel())
+            off += value.size
+    base.append(np.zeros(1))  # the dummy slot that padding components write to
+    lay = ViewLayout(tuple(names), tuple(offsets), tuple(shapes))
+    where = dict(zip(names, offsets))
+    idx = np.array([where[c.base] + (c.channel or 0) for c in comps], np.int32)
+    return lay, np.concatenate(base), idx
+
+
+def padded(k: int) -> int:
+    """Parameter counts are padded to a multiple of 4 so that fits of 1-4 (5-8, ...) unknowns share a program."""
+    return 4 * max(1, math.ceil(k / 4))
+
+
+@functools.lru_cache(maxsize=32)
+def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple):
+    """``(x, idx, base, target, sqrtw) -> (r, J, dropped)`` for one view, jit-compiled (cached)."""
+    scene, kw = key.scene, dict(render_kw)
+
+    def residual(x, idx, base, target, sqrtw):
+        full = base.at[idx].set(x)
+        params = {name: full[o:o + math.prod(s)].reshape(s)
+                  for name, o, s in zip(layout.names, layout.offsets, layout.shapes)}
+        image, info = jaxrt.render(scene, params, return_info=True, **kw)
+        r = (sqrtw * (image - target)).ravel()
+        return r, (r, info["dropped_weight"])
+
+    @jax.jit
+    def program(x, idx, base, target, sqrtw):
+        jac, (r, dropped) = jax.jacfwd(residual, has_aux=True)(x, idx, base, target, sqrtw)
+        return r, jac, dropped
+
+    return program
+
+
+# ----------------------------------------------------------------------------- the problem
+
+
+class Evaluation:
+    __slots__ = ("x", "r", "J", "dropped")
+
+    def __init__(self, x, r, J, dropped):
+        self.x, self.r, self.J, self.dropped = x, r, J, dropped
+
+    @property
+    def loss(self) -> float:
+        return 0.5 * float(np.dot(self.r, self.r))
+
+
+class Problem:
+    """The residual vector over all views as a function of the components' user-unit values."""
+
+    _registry: dict[int, "Problem"] = {}
+    _tokens = itertools.count(1)
+    _lock = threading.Lock()
+
+    def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict):
+        self.comps = list(comps)
+        self.k = len(comps)
+        self.kp = padded(self.k)
+        kw = tuple(sorted((a, b) for a, b in render_kw.items() if b is not None))
+        dtype = jnp.result_type(float)
+        self.dtype = dtype
+        self.views = []
+        for scene, t, w in zip(scenes, targets, sqrtws):
+            layout, base, idx = view_layout(scene, comps)
+            idx = np.concatenate([idx, np.full(self.kp - self.k, layout.size - 1, np.int32)])
+            self.views.append((view_program(_SceneKey(scene), layout, kw),
+                               jnp.asarray(idx), jnp.asarray(base, dtype), jnp.asarray(t, dtype),
+                               jnp.asarray(w, dtype)))
+        self.sqrtw = np.concatenate([np.asarray(w).ravel() for w in sqrtws])
+        self.n = self.sqrtw.size
+        self.n_used = int(np.count_nonzero(self.sqrtw))
+        self.shapes = [np.shape(t) for t in targets]
+        self.interrupted = False
+        self.evaluations = 0
+        with Problem._lock:
+            self.token = next(Problem._tokens)
+
+    def evaluate(self, x) -> Evaluation:
+        """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``."""
+        x = np.asarray(x, np.float64)
+        xp = jnp.asarray(np.concatenate([x, np.zeros(self.kp - self.k)]), self.dtype)
+        rs, js, dropped = [], [], []
+        for program, idx, base, t, w in self.views:
+            r, jac, d = program(xp, idx, base, t, w)
+            rs.append(np.asarray(r)), js.append(np.asarray(jac)[:, :self.k]), dropped.append(float(d))
+        self.evaluations += 1
+        return Evaluation(x, np.concatenate(rs), np.concatenate(js), dropped)
+
+    def images(self, ev: Evaluation) -> list[np.ndarray]:
+        """Weighted residual images per view (masked pixels 0), from an evaluation."""
+        out, off = [], 0
+        for shape in self.shapes:
+            size = math.prod(shape)
+            out.append(ev.r[off:off + size].reshape(shape))
+            off += size
+        return out
+
+    # -- the solver side: u -> r(x(u)) through a host callback --------------------------------
+
+    def __enter__(self):
+        Problem._registry[self.token] = self
+        return self
+
+    def __exit__(self, *exc):
+        Problem._registry.pop(self.token, None)
+
+    def _host(self, x):
+        """Called from inside the solvers' compiled steps; NaNs after Ctrl-C (the step is then discarded)."""
+        if self.interrupted:
+            return np.full(self.n, np.nan, self.dtype), np.full((self.n, self.k), np.nan, self.dtype)
+        try:
+            ev = self.evaluate(x)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            return np.full(self.n, np.nan, self.dtype), np.full((self.n, self.k), np.nan, self.dtype)
+        return ev.r.astype(self.dtype), ev.J.astype(self.dtype)
+
+
+def _dispatch(token, x):
+    return Problem._registry[int(token)]._host(x)
+
+
+@functools.lru_cache(maxsize=64)
+def solver_residual(n: int, k: int, dtype_name: str):
+    """``fn(u, args) -> (r, None)`` for optimistix, with ``args = (token, kind, lo, hi)``.
+
+    One function object per residual size, so compiled solver steps are shared across fits.
+    """
+    dtype = np.dtype(dtype_name)
+    shapes = (jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
+
+    def call(token, x):
+        return jax.pure_callback(_dispatch, shapes, token, x, vmap_method="sequential")
+
+    @jax.custom_jvp
+    def residual(token, x):
+        return call(token, x)[0]
+
+    @residual.defjvp
+    def _jvp(primals, tangents):
+        token, x = primals
+        _, dx = tangents
+        r, jac = call(token, x)
+        return r, jac @ dx
+
+    def fn(u, args):
+        token, kind, lo, hi = args
+        return residual(token, forward(u, kind, lo, hi)), None
+
+    return fn
