@@ -2,10 +2,12 @@
 
 Two layers, so that compilation is paid once per scene, not once per fit or per solver:
 
-* the *view program* (one per scene content, varied parameter set, padded parameter count and
-  render options): ``x -> (r, J, dropped)`` with ``J = jacfwd(r)``, in user units. It is the
-  expensive program (the whole renderer and its JVP) and it is cached by the scene's content,
-  so fits with other start values, other solvers or other parameters of the same scene reuse it;
+* the *view program* (one per scene content, varied parameter set and render options):
+  ``x -> (r, J, dropped)`` with ``J = jacfwd(r)``, in user units. It is the expensive program
+  (the whole renderer and its JVP) and it is cached by the scene's content, so fits with other
+  start values, other solvers or other parameters of the same scene reuse it. ``x`` is padded
+  with inert slots: to a multiple of 4, or to the size of an already compiled program when that
+  costs at most twice the tangents (a compile takes seconds, a spare tangent microseconds);
 * the *solver residual* ``u -> r(x(u))`` that the optimistix solvers trace: the constraint maps
   plus a ``jax.pure_callback`` into the view programs, wrapped in a ``jax.custom_jvp`` whose
   tangent is ``J @ dx``. Solvers therefore compile in about a second and see exactly the
@@ -14,6 +16,7 @@ Two layers, so that compilation is paid once per scene, not once per fit or per 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import itertools
@@ -136,7 +139,8 @@ class _SceneKey:
     """A scene, hashed and compared by content (its pytree structure and array bytes)."""
 
     def __init__(self, scene: jaxrt.Scene):
-        leaves, treedef = jax.tree_util.tree_flatten(scene)
+        # the file name only labels errors: equal content from another file renders the same
+        leaves, treedef = jax.tree_util.tree_flatten(dataclasses.replace(scene, file=None))
         h = hashlib.sha256()
         for leaf in leaves:
             a = np.ascontiguousarray(np.asarray(leaf))
@@ -187,15 +191,17 @@ def view_layout(scene: jaxrt.Scene, comps: Sequence[Component]) -> tuple[ViewLay
     return lay, np.concatenate(base), idx
 
 
-def padded(k: int) -> int:
-    """Parameter counts are padded to a multiple of 4 so that fits of 1-4 (5-8, ...) unknowns share a program."""
-    return 4 * max(1, math.ceil(k / 4))
+def padded(k: int, compiled=()) -> int:
+    """The program size for ``k`` unknowns: a compiled size in ``[k, max(8, 2k)]``, else k rounded up to 4."""
+    fits = [size for size in compiled if k <= size <= max(8, 2 * k)]
+    return min(fits) if fits else 4 * max(1, math.ceil(k / 4))
 
 
 @functools.lru_cache(maxsize=32)
 def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple):
     """``(x, idx, base, target, sqrtw) -> (r, J, dropped)`` for one view, jit-compiled (cached)."""
     scene, kw = key.scene, dict(render_kw)
+    sizes: set[int] = set()  # the sizes of x compiled so far
 
     def residual(x, idx, base, target, sqrtw):
         full = base.at[idx].set(x)
@@ -210,7 +216,7 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple):
         jac, (r, dropped) = jax.jacfwd(residual, has_aux=True)(x, idx, base, target, sqrtw)
         return r, jac, dropped
 
-    return program
+    return program, sizes
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -237,17 +243,20 @@ class Problem:
     def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict):
         self.comps = list(comps)
         self.k = len(comps)
-        self.kp = padded(self.k)
         kw = tuple(sorted((a, b) for a, b in render_kw.items() if b is not None))
         dtype = jnp.result_type(float)
         self.dtype = dtype
+        # jax runs host callbacks with the CPU as default device, which is part of the jit cache key:
+        # pinning one device for every evaluation gives one compiled program for direct and callback calls.
+        self.device = jax.devices()[0]
         self.views = []
         for scene, t, w in zip(scenes, targets, sqrtws):
             layout, base, idx = view_layout(scene, comps)
-            idx = np.concatenate([idx, np.full(self.kp - self.k, layout.size - 1, np.int32)])
-            self.views.append((view_program(_SceneKey(scene), layout, kw),
-                               jnp.asarray(idx), jnp.asarray(base, dtype), jnp.asarray(t, dtype),
-                               jnp.asarray(w, dtype)))
+            program, sizes = view_program(_SceneKey(scene), layout, kw)
+            size = padded(self.k, sizes)
+            idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
+            self.views.append((program, sizes, size, jnp.asarray(idx), jnp.asarray(base, dtype),
+                               jnp.asarray(t, dtype), jnp.asarray(w, dtype)))
         self.sqrtw = np.concatenate([np.asarray(w).ravel() for w in sqrtws])
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
@@ -260,11 +269,13 @@ class Problem:
     def evaluate(self, x) -> Evaluation:
         """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``."""
         x = np.asarray(x, np.float64)
-        xp = jnp.asarray(np.concatenate([x, np.zeros(self.kp - self.k)]), self.dtype)
         rs, js, dropped = [], [], []
-        for program, idx, base, t, w in self.views:
-            r, jac, d = program(xp, idx, base, t, w)
-            rs.append(np.asarray(r)), js.append(np.asarray(jac)[:, :self.k]), dropped.append(float(d))
+        with jax.default_device(self.device):
+            for program, sizes, size, idx, base, t, w in self.views:
+                xp = np.concatenate([x, np.zeros(size - self.k)]).astype(self.dtype)
+                r, jac, d = program(xp, idx, base, t, w)
+                rs.append(np.asarray(r)), js.append(np.asarray(jac)[:, :self.k]), dropped.append(float(d))
+                sizes.add(size)
         self.evaluations += 1
         return Evaluation(x, np.concatenate(rs), np.concatenate(js), dropped)
 
@@ -330,3 +341,23 @@ def solver_residual(n: int, k: int, dtype_name: str):
         return residual(token, forward(u, kind, lo, hi)), None
 
     return fn
+
+
+def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render_options=None) -> np.ndarray:
+    """Render ``scene`` with ``values`` (by parameter path) through the program a fit of those paths uses.
+
+    A target made this way costs no compilation of its own when the same paths are fitted next.
+    """
+    from ._params import components, initial_values
+
+    comps = components(list(values), scene.params)
+    initial_values(comps, scene.params, values)  # checks the values' keys and shapes
+    x = []
+    for c in comps:  # exact values (a fit's start would be nudged off the bounds)
+        raw = np.asarray(values[c.path], np.float64)
+        x.append(float(raw if raw.ndim == 0 else raw[c.channel if c.channel is not None else 0]))
+    cam = scene.camera
+    zero = np.zeros((cam.height, cam.width, 3))
+    kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
+    problem = Problem([scene], comps, [zero], [np.ones_like(zero)], kw)
+    return problem.images(problem.evaluate(x))[0]

@@ -7,10 +7,11 @@ rays -> intersect -> shade -> recurse -> image.
 from ._errors import SceneError as SceneError
 from ._render import parameters as parameters
 from ._render import render as render
+from ._render import render_batch as render_batch
 from ._scene import Scene as Scene
 from ._scene import load_scene as load_scene
 from ._scene import scene_from_dict as scene_from_dict
 from .io import load_image as load_image
 from .io import save_image as save_image
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "save_image", "load_image"]
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image"]

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._math import normalize
+from ._math import normalize, uniform_at
 
 
 def frame(eye, look_at, up):
@@ -26,30 +26,35 @@ def frame(eye, look_at, up):
     return forward, right, true_up
 
 
-def offsets(sampler: str, spp: int, key, height: int, width: int, dtype) -> Float[Array, "H W S 2"]:
-    """Sub-pixel sample positions in ``[0, 1]^2`` as ``(dx, dy)``, per pixel and sample."""
+def offsets(sampler: str, spp: int, key, pixels, dtype) -> Float[Array, "P S 2"]:
+    """Sub-pixel sample positions ``(dx, dy)`` in ``[0, 1]^2`` for the given pixel indices
+    (``row * width + column``); random ones depend only on the seed and the pixel."""
+    p = pixels.shape[0]
     if sampler == "center":
-        return jnp.full((height, width, 1, 2), 0.5, dtype)
+        return jnp.full((p, 1, 2), 0.5, dtype)
     if sampler == "random":
-        return jax.random.uniform(key, (height, width, spp, 2), dtype)
+        return uniform_at(key, pixels, (spp, 2), dtype)
     n = math.isqrt(spp)
     cells = (np.arange(n) + 0.5) / n if sampler == "grid" else np.arange(n) / n
     gx, gy = np.meshgrid(cells, cells, indexing="xy")
-    base = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], -1), dtype)  # (spp, 2), row-major over cells
-    base = jnp.broadcast_to(base, (height, width, spp, 2))
+    base = jnp.broadcast_to(jnp.asarray(np.stack([gx.ravel(), gy.ravel()], -1), dtype), (p, spp, 2))
     if sampler == "grid":
         return base
-    return base + jax.random.uniform(key, (height, width, spp, 2), dtype) / n
+    return base + uniform_at(key, pixels, (spp, 2), dtype) / n
 
 
-def camera_rays(camera, sampler: str, spp: int, key, dtype):
-    """Camera rays for every sample, ordered (row, column, sample): ``(origins, directions)``."""
+def camera_rays(camera, sampler: str, spp: int, key, dtype, row0=0, rows=None):
+    """Camera rays of every sample of image rows ``row0 .. row0 + rows - 1`` (default: all),
+    ordered (row, column, sample): ``(origins, directions)``. ``row0`` may be traced."""
     h, w = camera.height, camera.width
+    rows = h if rows is None else rows
     eye = jnp.asarray(camera.eye, dtype)
     forward, right, true_up = frame(eye, jnp.asarray(camera.look_at, dtype), jnp.asarray(camera.up, dtype))
-    off = offsets(sampler, spp, key, h, w, dtype)
+    row = row0 + jnp.arange(rows)
+    pixels = (row[:, None] * w + jnp.arange(w)[None, :]).reshape(-1)
+    off = offsets(sampler, spp, key, pixels, dtype).reshape(rows, w, -1, 2)
     x = jnp.arange(w, dtype=dtype)[None, :, None] + off[..., 0]
-    y = jnp.arange(h, dtype=dtype)[:, None, None] + off[..., 1]
+    y = row.astype(dtype)[:, None, None] + off[..., 1]
     tan = math.tan(math.radians(camera.fov) / 2)
     a = (2.0 * x / w - 1.0) * (tan * w / h)
     b = (1.0 - 2.0 * y / h) * tan

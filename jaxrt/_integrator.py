@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading
-from ._math import dot, normalize
+from ._math import dot, normalize, uniform_at
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, closest_hit, occluded, surface
 
@@ -173,13 +173,13 @@ def _compact(rays: Rays, capacity: int):
     return out, dropped
 
 
-def _sample_branch(children, key):
+def _sample_branch(children, key, offset):
     refl, refr = children
     a = jax.lax.stop_gradient(jnp.where(refl.alive, jnp.mean(refl.w, -1), 0.0))
     b = jax.lax.stop_gradient(jnp.where(refr.alive, jnp.mean(refr.w, -1), 0.0))
     total = a + b
     p_r = jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), 1.0)
-    u = jax.random.uniform(key, p_r.shape, p_r.dtype)
+    u = uniform_at(key, refl.sample + offset, (), p_r.dtype)  # per camera sample, not per batch slot
     take_r = u < p_r
     prob = jnp.where(take_r, p_r, 1.0 - p_r)
     scale = jnp.where(prob > 0, 1.0 / jnp.where(prob > 0, prob, 1.0), 0.0)[:, None]
@@ -188,7 +188,7 @@ def _sample_branch(children, key):
                 pick(refl.alive, refr.alive))
 
 
-def _next_level(plan: Plan, children, key):
+def _next_level(plan: Plan, children, key, offset):
     """The next level's rays from a level's candidate children, and the path weight dropped."""
     zero = jnp.zeros((), children[0].w.dtype)
     if len(children) == 1:
@@ -197,11 +197,14 @@ def _next_level(plan: Plan, children, key):
         return _concat(children), zero
     if plan.branching == "wavefront":
         return _compact(_concat(children), plan.capacity)
-    return _sample_branch(children, key), zero
+    return _sample_branch(children, key, offset), zero
 
 
-def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key):
+def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, offset=0):
     """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits.
+
+    ``offset`` is the global index of the batch's first camera sample (for tiles and shards),
+    so random choices depend only on the sample, not on how the image is split.
 
     Levels whose ray batches have the same size (all levels after the first, except in the
     exact tree) run as one ``lax.scan``, so compile time does not grow with ``max_depth``;
@@ -217,7 +220,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key):
         radiance = radiance.at[rays.sample].add(contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)
-        nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth))
+        nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), offset)
         return nxt, radiance, lost
 
     branches = plan.mirror or plan.refract

@@ -64,3 +64,10 @@ def _safe_pow_jvp(primals, tangents):
     dydx = jnp.where(pos, jnp.minimum(p * jnp.exp((p - 1.0) * lx), big), 0.0)
     dydp = y * lx
     return y, dydx * dx + dydp * dp
+
+
+def uniform_at(key, index, shape=(), dtype=None):
+    """Uniform numbers in [0, 1) that depend only on ``key`` and each integer ``index``
+    (not on batch layout), so tiled, sharded and whole renders draw the same samples."""
+    dtype = dtype or jnp.result_type(float)
+    return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), shape, dtype))(index)

@@ -115,18 +115,44 @@ def _cast(tree, dtype):
     return jax.tree.map(cast, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("plan",))
-def _render(scene: Scene, params, seed, plan: Plan):
+def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
+    """Image rows ``row0 .. row0 + rows - 1`` (``row0`` may be traced) and the dropped weight."""
     dtype = jnp.result_type(float)
     scene = _cast(scene, dtype)
     key = jax.random.key(seed)
-    o, d = camera_rays(scene.camera, plan.sampler, plan.spp, jax.random.fold_in(key, 0), dtype)
+    cam = scene.camera
+    o, d = camera_rays(cam, plan.sampler, plan.spp, jax.random.fold_in(key, 0), dtype, row0, rows)
     n = o.shape[0]
     rays = Rays(o, d, jnp.ones((n, 3), dtype), jnp.arange(n, dtype=jnp.int32), jnp.ones((n,), bool))
-    radiance, dropped = trace(plan, scene, _materials(scene, params, dtype), params, rays, jax.random.fold_in(key, 1))
-    cam = scene.camera
-    image = radiance.reshape(cam.height, cam.width, plan.spp, 3).mean(axis=2)
-    return image, dropped / n
+    offset = row0 * cam.width * plan.spp
+    radiance, dropped = trace(plan, scene, _materials(scene, params, dtype), params, rays,
+                              jax.random.fold_in(key, 1), offset)
+    image = radiance.reshape(rows, cam.width, plan.spp, 3).mean(axis=2)
+    return image, dropped
+
+
+_render_rows = jax.jit(_rows, static_argnames=("plan", "rows"))
+
+
+def _sharded(scene: Scene, params, seed, plan: Plan, mesh, rows: int):
+    """The image split by rows over the devices of ``mesh`` (one axis), padded to a multiple."""
+    from jax.sharding import AxisType, Mesh
+    from jax.sharding import PartitionSpec as P
+
+    # an Auto-typed copy of the caller's mesh: no explicit-sharding types leak into the caller's
+    # arrays (parameters and gradients stay ordinary replicated arrays)
+    mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
+    axis = mesh.axis_names[0]
+    ndev = mesh.devices.size
+
+    def shard(scene, params, seed):
+        row0 = jax.lax.axis_index(axis) * rows
+        image, dropped = _rows(scene, params, seed, plan, row0, rows)
+        return image, jax.lax.psum(dropped, axis)
+
+    f = jax.shard_map(shard, mesh=mesh, in_specs=(P(), P(), P()), out_specs=(P(axis), P()), check_vma=False)
+    image, dropped = jax.jit(f)(scene, params, seed)
+    return image[: scene.camera.height], dropped / ndev
 
 
 _device_scenes: dict[int, tuple] = {}
@@ -147,6 +173,7 @@ def _on_device(scene: Scene, dtype) -> Scene:
 def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: Optional[int] = None,
            max_depth: Optional[int] = None, sampler: Optional[str] = None, seed: Optional[int] = None,
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,
+           tile: Optional[int] = None, mesh=None, progress: Optional[bool] = None,
            return_info: bool = False) -> Float[Array, "H W 3"]:
     """Render ``scene`` as a ``(height, width, 3)`` linear RGB image.
 
@@ -160,12 +187,127 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     camera rays (default 2, so the first bounce is always exact). With ``return_info`` the result is ``(image, info)`` where
     ``info["dropped_weight"]`` is the mean path weight per sample lost to the capacity.
 
+    Large images: ``tile`` renders ``tile`` rows at a time (memory bounded by one tile; a
+    tqdm progress bar appears when it takes more than a few seconds, or as ``progress``
+    says). Several devices: ``mesh`` (a one-axis ``jax.sharding.Mesh``, e.g.
+    ``jax.make_mesh((jax.device_count(),), ("rows",))``) splits the rows over its devices.
+    The image is the same, to rounding, whichever way it is split: random numbers depend only
+    on the seed and the pixel sample.
+
     Differentiable in ``params`` with ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and friends.
     """
     dtype = jnp.result_type(float)
     plan = make_plan(scene, tuple(params or ()), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
                      branching=branching, capacity=capacity)
     merged = merge(scene, params, dtype)
-    seed = scene.settings.seed if seed is None else seed
-    image, dropped = _render(_on_device(scene, dtype), merged, jnp.asarray(seed, jnp.uint32), plan)
+    seed = jnp.asarray(scene.settings.seed if seed is None else seed, jnp.uint32)
+    dev = _on_device(scene, dtype)
+    h = scene.camera.height
+    if mesh is not None and mesh.devices.size > 1:
+        rows = -(-h // mesh.devices.size)
+        image, dropped = _sharded(dev, merged, seed, plan, mesh, rows)
+    elif tile is not None and int(tile) < h:
+        image, dropped = _tiled(dev, merged, seed, plan, int(tile), progress)
+    else:
+        image, dropped = _render_rows(dev, merged, seed, plan, 0, h)
     return (image, {"dropped_weight": dropped}) if return_info else image
+
+
+def _tiled(scene: Scene, params, seed, plan: Plan, tile: int, progress: Optional[bool]):
+    """Render ``tile`` rows at a time with one compiled program; the last tile is padded."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    if tile < 1:
+        raise ValueError(f"tile must be >= 1 rows, got {tile}")
+    h = scene.camera.height
+    starts = list(range(0, h, tile))
+    bar, parts, dropped = None, [], 0.0
+    concrete = not isinstance(params, jax.core.Tracer) and not any(
+        isinstance(v, jax.core.Tracer) for v in jax.tree.leaves(params))
+    t_prev = None
+    for k, row0 in enumerate(starts):
+        image, lost = _render_rows(scene, params, seed, plan, jnp.asarray(row0, jnp.int32), tile)
+        parts.append(image)
+        dropped = dropped + lost * tile
+        if bar is not None:
+            bar.update(1)
+        elif concrete and progress is not False:
+            jax.block_until_ready(image)
+            now = time.perf_counter()
+            # after the first tile (which compiles), estimate the rest from one tile's time
+            if progress or (t_prev is not None and (now - t_prev) * (len(starts) - k - 1) > 3.0):
+                bar = tqdm(total=len(starts), initial=k + 1, desc="render tiles", unit="tile", leave=False)
+            t_prev = now
+    if bar is not None:
+        bar.close()
+    image = jnp.concatenate(parts)[:h]
+    return image, dropped / (len(starts) * tile)
+
+
+def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, max_depth: Optional[int] = None,
+                 sampler: Optional[str] = None, seed: Optional[int] = None, fresnel: Optional[str] = None,
+                 branching: Optional[str] = None, capacity: Optional[float] = None) -> Float[Array, "B H W 3"]:
+    """Render many scenes of the same structure in one vmapped call: ``(B, height, width, 3)``.
+
+    ``scenes`` is a list of scenes that differ only in values (cameras, light positions,
+    geometry coordinates, materials; the same shapes, lights and materials), or one scene
+    rendered ``B`` times with batched ``params`` (each value with a leading axis of size B).
+    ``params`` is a dict of overrides (batched along axis 0 when given per scene) or a list
+    of dicts, one per scene. ``mesh`` (a one-axis ``jax.sharding.Mesh``) splits the batch
+    over its devices. Render settings are shared and come from the first scene.
+    """
+    from jax.sharding import AxisType, Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    dtype = jnp.result_type(float)
+    if isinstance(scenes, Scene):  # one scene, params batched along axis 0
+        if not isinstance(params, Mapping) or not params:
+            raise ValueError("render_batch with one scene needs a dict of batched params (leading batch axis)")
+        sizes = {int(np.shape(v)[0]) if np.ndim(v) else -1 for v in params.values()}
+        if len(sizes) != 1 or -1 in sizes:
+            raise ValueError(f"batched params must all have the same leading batch axis, got sizes {sorted(sizes)}")
+        b = sizes.pop()
+        scenes, per_scene = [scenes] * b, [{k: v[i] for k, v in params.items()} for i in range(b)]
+    else:
+        scenes = list(scenes)
+        if isinstance(params, Mapping) or params is None:
+            per_scene = [params] * len(scenes)  # the same overrides for every scene
+        else:
+            per_scene = list(params)
+            if len(per_scene) != len(scenes):
+                raise ValueError(f"got {len(per_scene)} parameter dicts for {len(scenes)} scenes")
+    if not scenes:
+        raise ValueError("render_batch needs at least one scene")
+    b = len(scenes)
+    first = scenes[0]
+    struct = jax.tree.structure(first)
+    for k, sc in enumerate(scenes[1:], 1):
+        if jax.tree.structure(sc) != struct or any(
+                np.shape(x) != np.shape(y) for x, y in zip(jax.tree.leaves(first), jax.tree.leaves(sc))):
+            raise ValueError(f"scene {k} differs in structure from scene 0 (shapes, lights, materials, "
+                             "image size and render settings must match)")
+    names = set().union(*(p or {} for p in per_scene))
+    for sc in scenes:
+        names |= {k for k, v in sc.params.items() if np.any(v != 0)}
+    plan = make_plan(first, tuple(sorted(names)), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
+                     branching=branching, capacity=capacity)
+    stacked_scene = jax.tree.map(lambda *xs: jnp.stack(xs), *(_on_device(sc, dtype) for sc in scenes))
+    stacked_params = jax.tree.map(lambda *xs: jnp.stack(xs), *(merge(sc, p, dtype) for sc, p in zip(scenes, per_scene)))
+    seed = jnp.asarray(first.settings.seed if seed is None else seed, jnp.uint32)
+    h = first.camera.height
+    fn = jax.vmap(lambda sc, p: _rows(sc, p, seed, plan, 0, h)[0])
+    if mesh is not None and mesh.devices.size > 1:
+        mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
+        ndev = mesh.devices.size
+        pad = (-b) % ndev
+        if pad:
+            rep = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+            stacked_scene, stacked_params = jax.tree.map(rep, (stacked_scene, stacked_params))
+        sh = NamedSharding(mesh, P(mesh.axis_names[0]))
+        stacked_scene, stacked_params = jax.tree.map(
+            lambda x: jax.lax.with_sharding_constraint(x, sh) if isinstance(x, jax.core.Tracer)
+            else jax.device_put(x, sh), (stacked_scene, stacked_params))
+        return jax.jit(fn, out_shardings=sh)(stacked_scene, stacked_params)[:b]
+    return jax.jit(fn)(stacked_scene, stacked_params)

@@ -18,7 +18,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import SceneError
-from ._validate import Reader
+from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._mesh import load_mesh
 
@@ -82,12 +82,14 @@ def load_scene(path: str | os.PathLike) -> Scene:
             text = f.read()
     except OSError as e:
         raise SceneError(path, "<file>", f"cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise SceneError(path, "<file>", "not UTF-8 text") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise SceneError(path, "<file>", f"invalid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    except UnicodeDecodeError:
-        raise SceneError(path, "<file>", "not UTF-8 text") from None
+    except RecursionError:
+        raise SceneError(path, "<file>", "invalid JSON: nested too deeply") from None
     return scene_from_dict(doc, base_dir=os.path.dirname(os.path.abspath(path)), file=path)
 
 
@@ -131,14 +133,17 @@ class _Loader:
         up = r.vector(c["up"], "camera.up", nonzero=True)
         fov = r.number(c["fov"], "camera.fov", gt=0, lt=180)
         width, height = r.integer(c["width"], "camera.width", ge=1), r.integer(c["height"], "camera.height", ge=1)
-        forward = look_at - eye
+        with np.errstate(over="ignore"):
+            forward = look_at - eye
+        if not np.all(np.isfinite(forward)):
+            raise r.fail("camera.look_at", "look_at - eye overflows: the points are too far apart")
         if not np.any(forward != 0):
             raise r.fail("camera.look_at", "must differ from camera.eye")
-        f = forward / np.linalg.norm(forward)
-        u = up / np.linalg.norm(up)
+        f, u = unit(forward), unit(up)
         if np.linalg.norm(np.cross(f, u)) < 1e-9:
             raise r.fail("camera.up", "must not be parallel to the viewing direction (look_at - eye)")
-        return Camera(eye, look_at, up, fov, width, height)
+        # only up's direction matters; stored unit so that a tiny or huge up survives float32
+        return Camera(eye, look_at, u, fov, width, height)
 
     def settings(self, s: Any, points: np.ndarray) -> Settings:
         r = self.r
@@ -156,8 +161,11 @@ class _Loader:
         if "epsilon" in s:
             epsilon = r.number(s["epsilon"], "render.epsilon", gt=0)
         else:
-            diag = float(np.linalg.norm(points.max(0) - points.min(0)))
-            epsilon = 1e-4 * diag if diag > 0 else 1e-4
+            half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
+            scale = float(np.max(np.abs(half)))
+            epsilon = 2e-4 * scale * float(np.linalg.norm(half / scale)) if scale > 0 else 1e-4
+            if not math.isfinite(epsilon):
+                raise r.fail("shapes", "the scene's bounding box is too large for a default render.epsilon")
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
     def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -166,6 +174,8 @@ class _Loader:
             raise r.fail("materials", "expected an object from material names to materials")
         names, fresnel = [], []
         for name, m in mats.items():
+            if not isinstance(name, str):
+                raise r.fail("materials", f"material names must be strings, got {name!r}")
             if name.startswith("_"):
                 continue
             field = f"materials.{name}"
@@ -215,30 +225,39 @@ class _Loader:
             if kind == "sphere":
                 c = r.vector(s["center"], f"{field}.center")
                 rad = r.number(s["radius"], f"{field}.radius", gt=0)
+                with np.errstate(over="ignore"):
+                    box = [c - rad, c + rad]
+                if not np.all(np.isfinite(box)):
+                    raise r.fail(field, "the sphere's bounds (center +- radius) overflow")
                 sph["center"].append(c), sph["radius"].append(rad), sph["material"].append(mat)
-                points += [c - rad, c + rad]
+                points += box
             elif kind == "plane":
                 p = r.vector(s["point"], f"{field}.point")
-                n = r.vector(s["normal"], f"{field}.normal", nonzero=True)
-                pln["point"].append(p), pln["normal"].append(n / np.linalg.norm(n)), pln["material"].append(mat)
+                n = r.direction(s["normal"], f"{field}.normal")
+                pln["point"].append(p), pln["normal"].append(n), pln["material"].append(mat)
             elif kind in ("quad", "triangle"):
-                if kind == "quad":
-                    v0 = r.vector(s["corner"], f"{field}.corner")
-                    e1 = r.vector(s["edge1"], f"{field}.edge1")
-                    e2 = r.vector(s["edge2"], f"{field}.edge2")
-                    points += [v0, v0 + e1, v0 + e2, v0 + e1 + e2]
-                else:
-                    vs = s["vertices"]
-                    if not isinstance(vs, list) or len(vs) != 3:
-                        raise r.fail(f"{field}.vertices", "expected a list of three points")
-                    a, b, c = (r.vector(v, f"{field}.vertices[{i}]") for i, v in enumerate(vs))
-                    v0, e1, e2 = a, b - a, c - a
-                    points += [a, b, c]
-                n = np.cross(e1, e2)
-                ln = np.linalg.norm(n)
-                if not ln > 0 or not np.isfinite(ln):
+                with np.errstate(over="ignore", invalid="ignore"):
+                    if kind == "quad":
+                        v0 = r.vector(s["corner"], f"{field}.corner")
+                        e1 = r.vector(s["edge1"], f"{field}.edge1")
+                        e2 = r.vector(s["edge2"], f"{field}.edge2")
+                        corners = [v0, v0 + e1, v0 + e2, v0 + e1 + e2]
+                    else:
+                        vs = s["vertices"]
+                        if not isinstance(vs, list) or len(vs) != 3:
+                            raise r.fail(f"{field}.vertices", "expected a list of three points")
+                        a, b, c = (r.vector(v, f"{field}.vertices[{i}]") for i, v in enumerate(vs))
+                        v0, e1, e2 = a, b - a, c - a
+                        corners = [a, b, c]
+                    if not (np.all(np.isfinite(corners)) and np.all(np.isfinite([e1, e2]))):
+                        raise r.fail(field, f"the {kind}'s coordinates overflow")
+                    # the normal from the edges scaled to unit size: no underflow or overflow
+                    n = np.cross(e1 / max(np.max(np.abs(e1)), 1e-300), e2 / max(np.max(np.abs(e2)), 1e-300))
+                    ln = np.linalg.norm(n)
+                if not ln > 0:
                     what = "edge1 and edge2 are parallel" if kind == "quad" else "the vertices are collinear"
                     raise r.fail(field, f"degenerate {kind}: {what}, so it has no area and no normal")
+                points += corners
                 self._add_patches(pat, v0[None], e1[None], e2[None], np.repeat((n / ln)[None, None], 3, 1),
                                   kind == "quad", mat)
             else:
@@ -281,8 +300,7 @@ class _Loader:
                 ppaths.append(f"{field}.power")
             else:
                 light = r.object(light, field, ("type", "direction", "irradiance"), required=("direction", "irradiance"))
-                d = r.vector(light["direction"], f"{field}.direction", nonzero=True)
-                dirs.append(d / np.linalg.norm(d))
+                dirs.append(r.direction(light["direction"], f"{field}.direction"))
                 params[f"{field}.irradiance"] = r.color(light["irradiance"], f"{field}.irradiance")
                 dpaths.append(f"{field}.irradiance")
         return Lights(np.array(pos).reshape(-1, 3), np.array(dirs).reshape(-1, 3), tuple(ppaths), tuple(dpaths))

@@ -44,7 +44,10 @@ class Reader:
                lt: float | None = None, le: float | None = None) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(field, f"expected a number, got {_describe(value)}")
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:  # an int beyond the float range
+            raise self.fail(field, f"must be finite, got {_describe(value)}") from None
         if not math.isfinite(x):
             raise self.fail(field, f"must be finite, got {_describe(value)}")
         if gt is not None and not x > gt:
@@ -89,6 +92,10 @@ class Reader:
             raise self.fail(field, "must not be the zero vector")
         return v
 
+    def direction(self, value: Any, field: str) -> np.ndarray:
+        """A non-zero 3-vector, returned as a unit vector (exact for tiny and huge inputs alike)."""
+        return unit(self.vector(value, field, nonzero=True))
+
     def color(self, value: Any, field: str) -> np.ndarray:
         """A colour: a number ``x`` (meaning ``[x, x, x]``) or three numbers, each finite and >= 0."""
         if isinstance(value, (list, tuple)):
@@ -101,25 +108,22 @@ class Reader:
         return np.full(3, x)
 
     def array(self, value: Any, field: str, cols: int, *, integer: bool = False) -> np.ndarray:
-        """An ``N x cols`` list of lists (numbers, or integers)."""
+        """An ``N x cols`` list of lists of numbers (JSON numbers only: no strings, no booleans)."""
         if not isinstance(value, (list, tuple)):
             raise self.fail(field, f"expected a list of {cols}-element lists, got {_describe(value)}")
+        for i, row in enumerate(value):
+            if not isinstance(row, (list, tuple)) or len(row) != cols:
+                raise self.fail(f"{field}[{i}]", f"expected a list of {cols} numbers, got {_describe(row)}")
+            for j, x in enumerate(row):
+                if isinstance(x, bool) or not isinstance(x, (int, float)):
+                    raise self.fail(f"{field}[{i}][{j}]", f"expected a number, got {_describe(x)}")
         try:
-            a = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.dtype == object or (a.size and (a.ndim != 2 or a.shape[1] != cols)):
+            a = np.array(value, dtype=np.float64).reshape(-1, cols)
+        except OverflowError:  # an int beyond the float range
             for i, row in enumerate(value):
-                if not isinstance(row, (list, tuple)) or len(row) != cols:
-                    raise self.fail(f"{field}[{i}]", f"expected a list of {cols} numbers, got {_describe(row)}")
                 for j, x in enumerate(row):
                     self.number(x, f"{field}[{i}][{j}]")
-            raise self.fail(field, f"expected an N x {cols} array of numbers")
-        a = a.reshape(-1, cols)
-        for i, row in enumerate(value):
-            for j, x in enumerate(row):
-                if isinstance(x, bool):
-                    raise self.fail(f"{field}[{i}][{j}]", f"expected a number, got {_describe(x)}")
+            raise  # unreachable: number() names the element
         bad = ~np.isfinite(a)
         if bad.any():
             i, j = map(int, np.argwhere(bad)[0])
@@ -129,8 +133,19 @@ class Reader:
             if frac.any():
                 i, j = map(int, np.argwhere(frac)[0])
                 raise self.fail(f"{field}[{i}][{j}]", f"expected an integer, got {a[i, j]:g}")
+            big = np.abs(a) >= 2.0**62
+            if big.any():  # no mesh has that many vertices; keep the int64 cast exact
+                i, j = map(int, np.argwhere(big)[0])
+                raise self.fail(f"{field}[{i}][{j}]", f"index out of range, got {a[i, j]:g}")
             return a.astype(np.int64)
         return a
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """``v / |v|`` for a finite non-zero vector, scaled first so that neither tiny nor huge
+    components underflow or overflow in the norm."""
+    w = v / np.max(np.abs(v))
+    return w / np.linalg.norm(w)
 
 
 def _join(field: str, key: str) -> str:

@@ -238,8 +238,8 @@ def test_snells_window():
             assert got[2] > 0.1
         else:
             np.testing.assert_array_equal(got, 0.0, err_msg=str(deg))
-    # the default wavefront keeps one ray per camera ray: at the window it must drop a branch, and say so
-    _, info = jaxrt.render(jaxrt.scene_from_dict(_snell_window(20)), return_info=True)
+    # a wavefront with room for half a ray per camera ray must drop a branch at the window, and say so
+    _, info = jaxrt.render(jaxrt.scene_from_dict(_snell_window(20)), capacity=0.5, return_info=True)
     assert float(info["dropped_weight"]) > 0
 
 

@@ -6,12 +6,12 @@ import os
 
 import numpy as np
 
-from .._validate import Reader
+from .._validate import Reader, unit
 
 
 def rotation(axis: np.ndarray, degrees: float) -> np.ndarray:
     """Right-hand-rule rotation by ``degrees`` about ``axis`` (need not be unit), 3x3."""
-    a = axis / np.linalg.norm(axis)
+    a = unit(np.asarray(axis, np.float64))
     th = np.radians(degrees)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
@@ -28,7 +28,7 @@ def _transform(t, field: str, r: Reader) -> np.ndarray:
             raise r.fail(f"{field}.matrix", f"expected 4 rows of 4 numbers, got {m.shape[0]} rows")
         if not np.array_equal(m[3], [0, 0, 0, 1]):
             raise r.fail(f"{field}.matrix", "the last row must be [0, 0, 0, 1]")
-        if abs(np.linalg.det(m[:3, :3])) < 1e-300:
+        if np.linalg.matrix_rank(m[:3, :3]) < 3:  # relative to the matrix's size: any scale is fine
             raise r.fail(f"{field}.matrix", "is singular")
         return m
     m = np.eye(4)
@@ -53,6 +53,12 @@ def _transform(t, field: str, r: Reader) -> np.ndarray:
         tm[:3, 3] = r.vector(t["translate"], f"{field}.translate")
         m = tm @ m
     return m
+
+
+def _rescaled(e: np.ndarray) -> np.ndarray:
+    """Each row divided by its largest absolute component (zero rows stay zero)."""
+    m = np.max(np.abs(e), axis=1, keepdims=True)
+    return np.divide(e, m, out=np.zeros_like(e), where=m > 0)
 
 
 def _read_file(path: str, field: str, r: Reader):
@@ -96,14 +102,26 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
         raise r.fail(label, f"face {bad} indexes a vertex out of range (there are {len(v)} vertices)")
     if "transform" in s:
         m = _transform(s["transform"], f"{field}.transform", r)
-        v = v @ m[:3, :3].T + m[:3, 3]
+        with np.errstate(over="ignore", invalid="ignore"):
+            v = v @ m[:3, :3].T + m[:3, 3]
+        if not np.all(np.isfinite(v)):
+            raise r.fail(f"{field}.transform", "the transformed vertex coordinates overflow")
     smooth = r.boolean(s.get("smooth", False), f"{field}.smooth")
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    fn = np.cross(b - a, c - a)
+    with np.errstate(over="ignore", invalid="ignore"):
+        e1, e2 = b - a, c - a
+    if not (np.all(np.isfinite(e1)) and np.all(np.isfinite(e2))):
+        where_v = f"{field}.file" if where else f"{field}.vertices"
+        raise r.fail(f"{field}.transform" if "transform" in s else where_v, "the vertex coordinates overflow")
+    fn = np.cross(_rescaled(e1), _rescaled(e2))  # rescaled edges: neither underflow nor overflow
     ln = np.linalg.norm(fn, axis=1, keepdims=True)
     fn = np.divide(fn, ln, out=np.zeros_like(fn), where=ln > 0)
     if smooth:
-        mesh = trimesh.Trimesh(v, f, process=False)
+        # scaled by a power of two (exact, and the normals do not depend on scale) so that
+        # trimesh's cross products cannot overflow or underflow
+        top = float(np.max(np.abs(v)))
+        s2 = 2.0 ** np.floor(np.log2(top)) if top > 0 else 1.0
+        mesh = trimesh.Trimesh(v / s2, f, process=False)
         vn = np.asarray(mesh.vertex_normals, np.float64)
         normals = vn[f]
     else:

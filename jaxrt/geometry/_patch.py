@@ -79,7 +79,7 @@ def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
         v0, e1, e2, quad, base = x
         t, i = _search_block(v0, e1, e2, quad, o, d, tmin)
         better = t < tb
-        return (jnp.where(better, t, tb), jnp.where(better, i + base, ib)), None
+        return (jnp.where(better, t, tb), jnp.where(better, (i + base).astype(ib.dtype), ib)), None
 
     init = (jnp.full(o.shape[:1], jnp.inf, o.dtype), jnp.zeros(o.shape[:1], jnp.int32))
     (tb, ib), _ = jax.lax.scan(step, init, xs)

@@ -1,0 +1,305 @@
+"""fitting: recovery of rho, rho_s, p and eta, uncertainties, identifiability, views, solvers.
+
+Targets are rendered with known values, then fitted from a start 30-50% off. Scenes are tiny
+(32x24 and 24x18, one centre sample per pixel) and built once per module: compiled programs
+are shared by scene content, so every fit after the first of a kind costs milliseconds.
+
+The glass scene shows, through the glass, only a smoothly lit diffuse wall (the spheres'
+shadows fall far outside the view), so the point-sample derivatives in eta are exact there;
+``test_eta_derivative_is_exact_in_the_glass_scene`` checks that premise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrt
+import fitting
+from fitting import _params
+from fitting._residuals import render
+
+GLASS_DOC = {
+    "camera": {"eye": [0, 0.5, 4], "look_at": [0, 0.5, 0], "up": [0, 1, 0], "fov": 40, "width": 32, "height": 24},
+    "render": {"spp": 1, "max_depth": 2},
+    "ambient": 0.05,
+    "materials": {"wall": {"rho": [0.7, 0.6, 0.5]},
+                  "plastic": {"rho": [0.6, 0.2, 0.1], "rho_s": 0.5, "p": 30},
+                  "glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}},
+    "shapes": [{"type": "plane", "point": [0, 0, -3], "normal": [0, 0, 1], "material": "wall"},
+               {"type": "sphere", "center": [-0.6, 0.5, 0], "radius": 0.5, "material": "plastic"},
+               {"type": "sphere", "center": [0.6, 0.5, 0], "radius": 0.5, "material": "glass"}],
+    "lights": [{"type": "point", "position": [-1, 3, 1], "power": 200}],
+}
+TRUE = {"plastic.rho": [0.6, 0.2, 0.1], "plastic.rho_s": [0.5, 0.5, 0.5], "plastic.p": 30.0, "glass.eta": 1.5}
+START = {"plastic.rho": [0.35, 0.29, 0.14], "plastic.rho_s": 0.3, "plastic.p": 42.0, "glass.eta": 1.95}
+ALL = list(TRUE)
+
+
+def quad_doc(light_direction, width=24, height=18):
+    """A plastic quad facing the camera under one directional light."""
+    return {
+        "camera": {"eye": [0, 0, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 40, "width": width,
+                   "height": height},
+        "render": {"spp": 1, "max_depth": 0},
+        "ambient": 0.1,
+        "background": 0.02,
+        "materials": {"plastic": {"rho": [0.5, 0.4, 0.3], "rho_s": 0.5, "p": 40}},
+        "shapes": [{"type": "quad", "corner": [-2, -1.5, 0], "edge1": [4, 0, 0], "edge2": [0, 3, 0],
+                    "material": "plastic"}],
+        "lights": [{"type": "directional", "direction": light_direction, "irradiance": 1.0}],
+    }
+
+
+QUAD_TRUE = {"plastic.rho": [0.5, 0.4, 0.3], "plastic.rho_s": [0.5, 0.5, 0.5], "plastic.p": 40.0}
+QUAD_START = {"plastic.rho": [0.3, 0.25, 0.2], "plastic.rho_s": 0.3, "plastic.p": 25.0}
+
+
+@pytest.fixture(scope="module")
+def glass():
+    scene = jaxrt.scene_from_dict(GLASS_DOC)
+    return scene, render(scene, TRUE)
+
+
+@pytest.fixture(scope="module")
+def quads():
+    """(no highlight in view, highlight in view): the same plastic under a grazing and a frontal light."""
+    dark = jaxrt.scene_from_dict(quad_doc([1, 0, 0.35]))
+    lit = jaxrt.scene_from_dict(quad_doc([0.3, 0, 1]))
+    return (dark, render(dark, QUAD_TRUE)), (lit, render(lit, QUAD_TRUE))
+
+
+def rel_err(true, got):
+    t, g = np.asarray(true, np.float64), np.asarray(got, np.float64)
+    return float(np.max(np.abs(g - t) / np.abs(t)))
+
+
+# ----------------------------------------------------------------------------- constraints
+
+
+@pytest.mark.parametrize("path,bounds", [("plastic.rho", None), ("glass.eta", None), ("plastic.p", None),
+                                         ("lights[0].power", None), ("glass.eta", (1.2, 2.5)),
+                                         ("plastic.p", (5.0, None))])
+def test_constraint_maps_round_trip(path, bounds):
+    scene_params = jaxrt.scene_from_dict(GLASS_DOC).params
+    comps = _params.components([path], scene_params, {path: bounds} if bounds else None)
+    con = comps[0].constraint
+    u = np.linspace(-8, 8, 33)
+    x = con.forward(u)
+    assert np.all(x > con.lo) and (con.kind == _params.POSITIVE or np.all(x < con.hi))
+    np.testing.assert_allclose(con.inverse(x), u, rtol=1e-9, atol=1e-9)
+    kind, lo, hi = _params.constraint_arrays(comps[:1])
+    np.testing.assert_allclose(np.asarray(_params.forward(jnp.asarray(u), kind[0], lo[0], hi[0])), x, rtol=1e-12)
+    # derivative used for the unconstrained gradient matches finite differences
+    h = 1e-6
+    np.testing.assert_allclose(con.derivative(u), (con.forward(u + h) - con.forward(u - h)) / (2 * h), rtol=1e-5)
+
+
+def test_default_constraints():
+    assert fitting.default_constraint("floor.rho").describe() == "(0, 1)"
+    assert fitting.default_constraint("plastic.rho_s").describe() == "(0, 1)"
+    assert fitting.default_constraint("glass.eta").describe() == "(1, 4)"
+    assert fitting.default_constraint("plastic.p").describe() == "> 0"
+    assert fitting.default_constraint("lights[1].irradiance").describe() == "> 0"
+
+
+def test_start_on_a_bound_is_moved_inside_with_a_warning():
+    scene_params = jaxrt.scene_from_dict(GLASS_DOC).params
+    comps = _params.components(["plastic.rho", "glass.eta"], scene_params)
+    x, warnings = _params.initial_values(comps, scene_params, {"plastic.rho": [0.0, 1.0, 0.5], "glass.eta": 1.0})
+    np.testing.assert_allclose(x, [1e-3, 1 - 1e-3, 0.5, 1.0 + 3e-3])
+    assert np.all(np.isfinite(_params.to_unconstrained(comps, x)))
+    assert len(warnings) == 3 and "plastic.rho[0]" in warnings[0] and "glass.eta" in warnings[2]
+
+
+def test_bad_bounds_and_init_are_errors():
+    scene_params = jaxrt.scene_from_dict(GLASS_DOC).params
+    with pytest.raises(fitting.FitError, match="must exceed"):
+        _params.components(["glass.eta"], scene_params, {"glass.eta": (2.0, 1.5)})
+    comps = _params.components(["glass.eta"], scene_params)
+    with pytest.raises(fitting.FitError, match="not being fitted"):
+        _params.initial_values(comps, scene_params, {"plastic.p": 3})
+    with pytest.raises(fitting.FitError, match="overlaps"):
+        _params.components(["plastic.rho", "plastic.rho[1]"], scene_params)
+
+
+# ----------------------------------------------------------------------------- recovery
+
+
+def test_eta_derivative_is_exact_in_the_glass_scene(glass):
+    """The premise of the eta tests: nothing with an edge is seen through the glass."""
+    scene, _ = glass
+    fd_h = 1e-5
+    plus = render(scene, {**TRUE, "glass.eta": 1.5 + fd_h})
+    minus = render(scene, {**TRUE, "glass.eta": 1.5 - fd_h})
+    fd = (plus - minus) / (2 * fd_h)
+    from fitting._residuals import Problem  # the Jacobian the fit uses
+
+    comps = _params.components(["glass.eta"], scene.params)
+    zero = np.zeros_like(fd)
+    ev = Problem([scene], comps, [zero], [np.ones_like(zero)], {}).evaluate([1.5])
+    assert np.max(np.abs(fd)) > 0.05
+    np.testing.assert_allclose(ev.J[:, 0], fd.ravel(), atol=1e-7)
+
+
+@pytest.mark.parametrize("path", ALL)
+def test_lm_recovers_one_parameter(glass, path):
+    scene, target = glass
+    res = fitting.fit(scene, target, [path], init={path: START[path]})
+    assert res.success, res.result
+    assert 0.3 <= rel_err(TRUE[path], res.initial[path]) <= 0.5
+    assert rel_err(TRUE[path], res.recovered[path]) < 1e-4
+    assert not res.warnings
+
+
+def test_lm_recovers_all_four_together(glass):
+    scene, target = glass
+    res = fitting.fit(scene, target, ALL, init=START)
+    assert res.success, res.result
+    for path in ALL:
+        assert rel_err(TRUE[path], res.recovered[path]) < 1e-4, path
+    assert res.loss < 1e-20
+    assert res.loss_history[0] > 1e-3
+    assert res.cond is not None and res.cond_scaled < 1e4
+    assert not res.warnings
+
+
+def test_single_channel_path(glass):
+    scene, target = glass
+    res = fitting.fit(scene, target, ["plastic.rho[0]"], init={"plastic.rho[0]": 0.4})
+    assert isinstance(res.recovered["plastic.rho[0]"], float)
+    assert abs(res.recovered["plastic.rho[0]"] - 0.6) < 1e-6
+
+
+def test_noise_true_values_within_three_standard_errors(glass):
+    scene, target = glass
+    sigma = 0.01 * float(np.mean(target))
+    noisy = target + np.random.default_rng(1).normal(0.0, sigma, target.shape)
+    res = fitting.fit(scene, noisy, ALL, init=START)
+    assert res.success, res.result
+    assert res.sigma == pytest.approx(sigma, rel=0.1)  # RSS / (n - k) estimates the noise
+    for path in ALL:
+        true, got, se = (np.atleast_1d(np.asarray(v, np.float64)) for v in
+                         (TRUE[path], res.recovered[path], res.stderr[path]))
+        assert np.all(se > 0), path
+        assert np.all(np.abs(got - true) < 3 * se), (path, got, true, se)
+    # a known noise level gives the same errors up to the ratio of sigmas
+    res2 = fitting.fit(scene, noisy, ALL, init=START, noise_sigma=2 * res.sigma)
+    np.testing.assert_allclose(res2.stderr["plastic.p"], 2 * res.stderr["plastic.p"], rtol=1e-6)
+
+
+def test_no_highlight_warns_rho_s_and_p_not_identifiable(quads):
+    (dark, target), _ = quads
+    res = fitting.fit(dark, target, list(QUAD_TRUE), init=QUAD_START)
+    assert rel_err(QUAD_TRUE["plastic.rho"], res.recovered["plastic.rho"]) < 1e-4
+    text = "\n".join(res.warnings)
+    assert "plastic.rho[" not in text
+    assert "plastic.rho_s[0] is not identifiable" in text
+    assert "plastic.p is not identifiable" in text
+    assert "highlight" in text
+
+
+def test_parameter_no_pixel_depends_on_is_an_error(quads):
+    (dark, target), _ = quads  # the quad fills the view: the background is never seen
+    with pytest.raises(fitting.FitError, match=r"no pixel depends on background\[0\], background\[1\], "
+                                               r"background\[2\] at the start values"):
+        fitting.fit(dark, target, ["background", "plastic.rho"])
+
+
+def test_two_views_fit_jointly(quads):
+    """The dark view alone cannot see rho_s and p; with a second light they are recovered jointly."""
+    (dark, t_dark), (lit, t_lit) = quads
+    paths = list(QUAD_TRUE)
+    res = fitting.fit([dark, lit], [t_dark, t_lit], paths, init=QUAD_START)
+    assert res.success, res.result
+    for path in paths:
+        assert rel_err(QUAD_TRUE[path], res.recovered[path]) < 1e-4, path
+    assert len(res.residual_images) == 2 and res.n_residuals == t_dark.size + t_lit.size
+    assert not [w for w in res.warnings if "identifiable" in w]
+
+
+# ----------------------------------------------------------------------------- solvers and results
+
+
+@pytest.mark.parametrize("solver", fitting.SOLVERS)
+def test_every_solver_reduces_the_loss(glass, solver):
+    scene, target = glass
+    seen = []
+    res = fitting.fit(scene, target, ALL, init=START, solver=solver, max_steps=40, callback=seen.append)
+    assert res.solver == solver and res.result
+    assert res.loss < 0.1 * res.loss_history[0]
+    assert [it.step for it in seen] == list(range(1, res.steps + 1))
+    assert all(np.isfinite(it.loss) and it.step_size >= 0 and it.elapsed > 0 for it in seen)
+    if solver != "adam":
+        assert rel_err(TRUE["plastic.p"], res.recovered["plastic.p"]) < 1e-3
+
+
+def test_result_fields(glass):
+    scene, target = glass
+    init = {"plastic.rho": START["plastic.rho"], "glass.eta": START["glass.eta"]}
+    res = fitting.fit(scene, target, ["plastic.rho", "glass.eta"], init=init, max_steps=3)
+    assert res.steps == 3 and res.result.startswith("nonlinear_max_steps_reached")
+    assert not res.success and any("without converging" in w for w in res.warnings)
+    n = res.steps + 1
+    assert len(res.loss_history) == len(res.grad_norm_history) == len(res.step_size_history) == n
+    assert len(res.history_values) == n and res.history_values[0] == res.initial
+    assert set(res.recovered) == set(res.stderr) == set(res.initial) == {"plastic.rho", "glass.eta"}
+    assert isinstance(res.recovered["plastic.rho"], list) and len(res.recovered["plastic.rho"]) == 3
+    assert res.components == ["plastic.rho[0]", "plastic.rho[1]", "plastic.rho[2]", "glass.eta"]
+    assert res.wall_time_s > 0 and np.asarray(res.covariance).shape == (4, 4)
+    d = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    for key in ("recovered", "stderr", "initial", "iterations", "wall_time_s", "loss_history", "solver", "result",
+                "warnings"):
+        assert key in d
+
+
+def test_ctrl_c_returns_the_best_result_so_far(glass):
+    scene, target = glass
+
+    def stop(it):
+        if it.step == 3:
+            raise KeyboardInterrupt
+
+    res = fitting.fit(scene, target, ALL, init=START, callback=stop)
+    assert res.result == "interrupted" and res.steps == 3
+    assert any("interrupted" in w for w in res.warnings)
+    assert res.loss_history[-1] < res.loss_history[0]
+    assert res.recovered == res.history_values[-1]  # LM's accepted iterates only improve
+
+
+def test_weights_and_mask(quads):
+    _, (lit, target) = quads
+    bad = target.copy()
+    bad[3, 4] = np.nan
+    with pytest.raises(fitting.FitError, match=r"targets\[0\]: 1 pixel\(s\) are NaN"):
+        fitting.fit(lit, bad, list(QUAD_TRUE))
+    res = fitting.fit(lit, bad, list(QUAD_TRUE), init=QUAD_START, mask=True)
+    assert any("masked 1 NaN" in w for w in res.warnings)
+    assert res.n_residuals == target.size - 3
+    assert rel_err(QUAD_TRUE["plastic.p"], res.recovered["plastic.p"]) < 1e-4
+    weights = np.ones(target.shape[:2])
+    weights[:, :12] = 4.0
+    res = fitting.fit(lit, target, list(QUAD_TRUE), init=QUAD_START, weights=weights)
+    assert rel_err(QUAD_TRUE["plastic.p"], res.recovered["plastic.p"]) < 1e-4
+
+
+def test_bad_input_errors(glass, tmp_path):
+    scene, target = glass
+    with pytest.raises(fitting.FitError, match=r"unknown parameter path 'plastic\.rhoo'; valid paths: .*glass\.eta"):
+        fitting.fit(scene, target, ["plastic.rhoo"])
+    with pytest.raises(fitting.FitError, match=r"targets\[0\]: target is 16x24 .* renders 32x24"):
+        fitting.fit(scene, target[:, :16], ["glass.eta"])
+    with pytest.raises(fitting.FitError, match="unknown solver"):
+        fitting.fit(scene, target, ["glass.eta"], solver="newton")
+    with pytest.raises(fitting.FitError, match="2 scenes but 3 targets"):
+        fitting.fit([scene, scene], [target] * 3, ["glass.eta"])
+    with pytest.raises(fitting.FitError, match="no such image file"):
+        fitting.fit(scene, str(tmp_path / "missing.exr"), ["glass.eta"])
+    png = tmp_path / "t.png"
+    jaxrt.save_image(png, target)
+    res = fitting.fit(scene, str(png), ["plastic.p"], init={"plastic.p": 20.0})
+    assert any("PNG" in w and "not linear radiance" in w for w in res.warnings)

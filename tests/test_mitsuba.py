@@ -1,0 +1,297 @@
+"""Agreement of ``jaxrt.render`` with Mitsuba 3 (through ``jaxrt.mitsuba``) on small scenes.
+
+Each test renders one scene with both renderers, with the same pixel sample positions on both
+sides, and bounds the difference with a tolerance explained where it is set.  Every test prints
+(``pytest -s``) and records (``record_property``, visible in JUnit XML) its largest difference.
+
+Mitsuba computes our quantity as ``jaxrt/mitsuba.py`` describes: one pass per light, a
+background pass with every diffuse ``rho`` set to 0, the ``direct`` integrator for diffuse-only
+scenes and the ``path`` integrator (depth offset +2 with diffuse materials, +1 without) for
+mirrors and glass.  Deterministic scenes use the ``scalar_rgb`` variant (for these tiny images
+it is faster than ``llvm_ad_rgb``, whose kernels are compiled first); the glass scene, which
+needs many samples, uses ``llvm_ad_rgb`` when it is available.  Ours renders in float64
+(``conftest.py``), Mitsuba in float32.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mitsuba")
+import jaxrt  # noqa: E402
+from jaxrt import mitsuba as jm  # noqa: E402
+
+LLVM = jm.available("llvm_ad_rgb")
+VARIANT = "scalar_rgb" if jm.available("scalar_rgb") else "llvm_ad_rgb" if LLVM else None  # probed last: current
+GLASS_VARIANT = "llvm_ad_rgb" if LLVM else VARIANT
+pytestmark = pytest.mark.skipif(VARIANT is None, reason="Mitsuba imports but neither scalar_rgb nor llvm_ad_rgb "
+                                                        "can be set")
+
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _leave_the_deterministic_variant_set():
+    """The glass test switches Mitsuba's (global) variant; other modules expect scalar_rgb."""
+    yield
+    jm.available(VARIANT)
+
+
+FLOOR = {"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"}
+
+
+def ours(doc, base_dir=".", **kw):
+    return np.asarray(jaxrt.render(jaxrt.scene_from_dict(doc, base_dir=base_dir), **kw), np.float64)
+
+
+def mitsuba(doc, variant=None, **kw):
+    return np.asarray(jm.render(doc, variant=variant or VARIANT, **kw), np.float64)
+
+
+def stats(a, b, mask=None):
+    """Largest and RMS difference (over pixels and channels), and pixel counts over 1e-4 and 1e-3."""
+    d = np.abs(a - b)
+    if mask is not None:
+        d = d[mask]
+    px = d.reshape(-1, 3).max(-1)
+    return {"max": float(d.max(initial=0.0)), "rms": float(np.sqrt(np.mean(d**2))) if d.size else 0.0,
+            "over_1e-4": int((px > 1e-4).sum()), "over_1e-3": int((px > 1e-3).sum()), "pixels": int(px.size)}
+
+
+def report(record_property, name, s):
+    print(f"\n{name}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
+    for k, v in s.items():
+        record_property(f"{name}.{k}", v)
+
+
+# ----------------------------------------------------------------------------- (1) diffuse, two lights, shadows
+
+
+def test_diffuse_point_and_directional_light_with_hard_shadows(record_property):
+    """Floor, wall, two spheres (one resting on the floor: a contact point, where shadow-ray
+    offsets matter most), a point and a directional light.  Direct integrator, centre sampler.
+
+    Away from shadow boundaries both renderers compute the same closed expression per pixel,
+    so the only difference is float32 (Mitsuba) vs float64 (ours): ~1e-5.  A pixel centre
+    whose shadow ray passes within an offset of an occluder can be lit in one renderer and
+    shadowed in the other (ours skips hits nearer than ``epsilon = 1e-4 * scene size`` and
+    ends point-light segments ``epsilon`` early; Mitsuba offsets by ``~(1 + |p|) * 9e-5``
+    along the normal), so up to 1% of the pixels may differ by more than 1e-3.
+    """
+    doc = {"camera": {"eye": [0.4, 1.3, 4.2], "look_at": [0, 0.4, 0], "up": [0, 1, 0], "fov": 38,
+                      "width": 64, "height": 48},
+           "materials": {"floor": {"rho": [0.7, 0.7, 0.65]}, "red": {"rho": [0.6, 0.1, 0.1]},
+                         "blue": {"rho": [0.1, 0.2, 0.7]}, "wall": {"rho": 0.5}},
+           "shapes": [FLOOR,
+                      {"type": "sphere", "center": [-0.6, 0.5, 0], "radius": 0.5, "material": "red"},
+                      {"type": "sphere", "center": [0.7, 0.45, 0.4], "radius": 0.35, "material": "blue"},
+                      {"type": "quad", "corner": [-2, 0, -1.2], "edge1": [4, 0, 0], "edge2": [0, 2, 0],
+                       "material": "wall"}],
+           "lights": [{"type": "point", "position": [1.5, 3, 2.5], "power": [300, 280, 260]},
+                      {"type": "directional", "direction": [-1, 2, 1.5], "irradiance": [0.9, 0.95, 1.0]}]}
+    a, b = ours(doc), mitsuba(doc)
+    # shadow-boundary pixels: black in one light's own pass with a lit 4-neighbour in it
+    boundary = np.zeros(a.shape[:2], bool)
+    for light in doc["lights"]:
+        p = mitsuba(dict(doc, lights=[light])).max(-1)
+        dark = p == 0
+        lit = np.zeros_like(dark)
+        lit[1:] |= p[:-1] > 0
+        lit[:-1] |= p[1:] > 0
+        lit[:, 1:] |= p[:, :-1] > 0
+        lit[:, :-1] |= p[:, 1:] > 0
+        boundary |= dark & lit
+    s = stats(a, b)
+    s["boundary_pixels"] = int(boundary.sum())
+    s["max_off_boundary"] = stats(a, b, ~boundary)["max"]
+    report(record_property, "diffuse", s)
+    assert a.min() >= 0 and a.max() > 0.1 and boundary.sum() > 50  # a lit scene with shadow edges
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["max_off_boundary"] < 1e-4
+    assert s["rms"] < 2e-5
+
+
+# ----------------------------------------------------------------------------- (2) mirrors
+
+
+def test_mirror_floor_reflects_a_lit_diffuse_sphere_and_the_background(record_property):
+    """A coloured mirror quad (rho_r only) under a diffuse sphere, two lights, a coloured
+    background, our max_depth 1 (Mitsuba: path, max_depth 3 for the light passes, 2 for the
+    background pass).  Only one diffuse shape, so Mitsuba's extra paths (diffuse
+    interreflection) need 4 segments and are cut by the depth.
+
+    Directly seen pixels agree to float32 precision.  In the reflection, Mitsuba starts the
+    reflected ray ``(1 + max|p|) * 8.9e-5`` (here ~2e-4) above the mirror (its
+    ``spawn_ray``), which is as if the mirror were raised by that much: the reflected sphere
+    moves by ~1e-4 and its shading by up to ~3e-4 (checked against a numpy ray cast of one
+    pixel during development: ours matched it to 1e-15, Mitsuba's reflected ray origin had
+    y = 1.9e-4).  Hence 1e-3 there.
+    """
+    doc = {"camera": {"eye": [0, 1.4, 4], "look_at": [0, 0.3, 0], "up": [0, 1, 0], "fov": 40,
+                      "width": 64, "height": 48},
+           "background": [0.2, 0.3, 0.5],
+           "materials": {"mirror": {"rho_r": [0.9, 0.85, 0.8]}, "red": {"rho": [0.7, 0.2, 0.1]}},
+           "shapes": [{"type": "quad", "corner": [-2, 0, 2], "edge1": [4, 0, 0], "edge2": [0, 0, -4],
+                       "material": "mirror"},
+                      {"type": "sphere", "center": [0.2, 0.6, 0], "radius": 0.5, "material": "red"}],
+           "lights": [{"type": "point", "position": [1.5, 3, 2], "power": 200},
+                      {"type": "directional", "direction": [-1, 1.5, 0.5], "irradiance": 0.8}]}
+    a, b = ours(doc, max_depth=1), mitsuba(doc, max_depth=1)
+    direct = mitsuba(doc, max_depth=0)
+    reflected = np.abs(b - direct).max(-1) > 0  # pixels that see something in the mirror
+    sphere_in_mirror = reflected & (b[..., 0] > b[..., 2] + 0.01)  # reddish: the lit sphere, not the sky
+    s = stats(a, b)
+    s["reflected_pixels"], s["sphere_in_mirror_pixels"] = int(reflected.sum()), int(sphere_in_mirror.sum())
+    s["max_direct"] = stats(a, b, ~reflected)["max"]
+    report(record_property, "mirror_floor", s)
+    assert reflected.sum() > 1000 and sphere_in_mirror.sum() > 50
+    assert s["max_direct"] < 1e-4
+    assert s["max"] < 1e-3 and s["rms"] < 1e-4
+
+
+def test_three_mirror_spheres_interreflect_to_depth_three(record_property):
+    """Three nearly touching mirror spheres with different coloured rho_r over a black quad,
+    in front of a coloured background, seen through a narrow field of view aimed at the gaps,
+    our max_depth 3 (Mitsuba: path, max_depth 4).  Every pixel is ``background * product of
+    the rho_r met``, or 0, so Mitsuba's ray offset (see the mirror-floor test) only matters
+    where a reflected ray grazes an edge.  Mitsuba at depth 2 differs from depth 3 on dozens
+    of pixels, so the third bounce is compared too."""
+    doc = {"camera": {"eye": [0, 0.25, 3.2], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 12,
+                      "width": 64, "height": 48},
+           "background": [0.9, 0.7, 0.5],
+           "materials": {"a": {"rho_r": [0.9, 0.6, 0.3]}, "b": {"rho_r": [0.3, 0.6, 0.9]},
+                         "c": {"rho_r": [0.8, 0.8, 0.5]}, "black": {}},
+           "shapes": [{"type": "sphere", "center": [-0.51, 0, 0], "radius": 0.5, "material": "a"},
+                      {"type": "sphere", "center": [0.51, 0.08, 0], "radius": 0.5, "material": "b"},
+                      {"type": "sphere", "center": [0, 0.1, -0.9], "radius": 0.45, "material": "c"},
+                      {"type": "quad", "corner": [-3, -0.55, 3], "edge1": [6, 0, 0], "edge2": [0, 0, -6],
+                       "material": "black"}],
+           "lights": []}
+    a, b = ours(doc, max_depth=3), mitsuba(doc, max_depth=3)
+    third = np.abs(b - mitsuba(doc, max_depth=2)).max(-1) > 1e-3
+    s = stats(a, b)
+    s["third_bounce_pixels"] = int(third.sum())
+    s["max_third_bounce"] = stats(a, b, third)["max"]
+    report(record_property, "mirror_spheres", s)
+    assert third.sum() >= 40
+    assert s["over_1e-4"] <= 3 and s["rms"] < 1e-4  # at most a few edge pixels
+    assert s["max_third_bounce"] < 1e-4
+
+
+# ----------------------------------------------------------------------------- (3) glass
+
+
+def sees_sphere(cam, spp, center, radius):
+    """Pixels where a ray through one of the ``grid`` sample positions meets the sphere
+    (the format's pinhole, in numpy)."""
+    n, w, h = math.isqrt(spp), cam["width"], cam["height"]
+    cells = (np.arange(n) + 0.5) / n
+    ys = (np.arange(h)[:, None, None, None] + cells[None, None, :, None]) * np.ones((1, w, 1, n))
+    xs = (np.arange(w)[None, :, None, None] + cells[None, None, None, :]) * np.ones((h, 1, n, 1))
+    eye = np.asarray(cam["eye"], float)
+    f = np.asarray(cam["look_at"], float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, cam["up"])
+    r /= np.linalg.norm(r)
+    t = math.tan(math.radians(cam["fov"]) / 2)
+    d = f + ((2 * xs / w - 1) * t * w / h)[..., None] * r + ((1 - 2 * ys / h) * t)[..., None] * np.cross(r, f)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    oc = eye - np.asarray(center, float)
+    b = d @ oc
+    hit = (b * b - (oc @ oc - radius**2) > 0) & (b < 0)
+    return hit.any(axis=(2, 3))
+
+
+def test_glass_sphere_with_exact_fresnel(record_property):
+    """A glass sphere (rho_r = rho_t = 1, eta 1.5, exact Fresnel) in front of a coloured
+    background, a black strip behind it and a black floor below, our max_depth 4 (Mitsuba:
+    path, max_depth 5).  Both use the grid sampler (Mitsuba's jitter-free ``stratified``):
+    the same N pixel sample positions.  Ours is exact (every branch, ``wavefront`` with no
+    dropped weight); Mitsuba picks reflection or refraction at random (probability F), so it
+    is compared statistically.
+
+    Variance model: with rho_r = rho_t = 1 Mitsuba's path weight is 1 whenever it leaves the
+    glass (the ``(eta1/eta2)^2`` factors cancel), so one sample is ``background * X`` with
+    ``X`` in {0, 1} (black, or cut by the depth) and ``P(X = 1) = q``, where ``q = ours /
+    background`` is the pixel's exact value.  Its per-pixel standard error is then at most
+    ``background * sqrt(q (1 - q) / (N - 1))`` (Bernoulli; Mitsuba's permuted strata are a
+    Latin hypercube, which is never worse than N/(N-1) times independent sampling).  Its
+    jitter-free strata choose each lobe with a probability rounded to a multiple of 1/N, a
+    bias below ``0.5 / N * background`` per decision, which changes sign across the sphere
+    as F varies.  The image RMS also stays under 1.5x the ``0.074 / sqrt(N)`` seen for this
+    kind of scene.
+    """
+    n_spp = 576  # 24 x 24; ours: 32x24 px x 576 samples, exact
+    bg = np.array([0.9, 0.8, 0.6])
+    doc = {"camera": {"eye": [0, 0.2, 4], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 30,
+                      "width": 32, "height": 24},
+           "render": {"sampler": "grid"},
+           "background": bg.tolist(),
+           "materials": {"glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}, "black": {}},
+           "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 0.8, "material": "glass"},
+                      {"type": "quad", "corner": [-0.25, -3, -2], "edge1": [0.5, 0, 0], "edge2": [0, 6, 0],
+                       "material": "black"},
+                      {"type": "quad", "corner": [-3, -0.9, 3], "edge1": [6, 0, 0], "edge2": [0, 0, -6],
+                       "material": "black"}],
+           "lights": []}
+    scene = jaxrt.scene_from_dict(doc)
+    a, info = jaxrt.render(scene, spp=n_spp, max_depth=4, return_info=True)
+    a = np.asarray(a, np.float64)
+    assert float(info["dropped_weight"]) == 0.0  # the wavefront kept every branch: exact
+    glass = sees_sphere(doc["camera"], n_spp, [0, 0, 0], 0.8)  # every other pixel is exact
+    b = mitsuba(doc, variant=GLASS_VARIANT, spp=n_spp, max_depth=4, seed=0)
+
+    q = np.clip(a / bg, 0, 1).mean(-1)[glass]
+    sigma = np.sqrt(q * (1 - q) / (n_spp - 1))  # standard error of b / bg per glass pixel
+    e = ((b - a) / bg).mean(-1)[glass]  # the same in every channel: one path serves all three
+    z = e / np.maximum(sigma, 0.5 / n_spp)
+    mean_z = e.sum() / np.sqrt((sigma**2).sum())
+    # radial bins over the sphere's image: centre, middle, rim (grazing Fresnel)
+    ys, xs = np.nonzero(glass)
+    r = np.hypot(ys - ys.mean(), xs - xs.mean())
+    bins = np.minimum((3 * r / (r.max() + 1e-9)).astype(int), 2)
+    bin_z = [float(e[bins == k].sum() / np.sqrt((sigma[bins == k] ** 2).sum())) for k in range(3)]
+    s = stats(a, b)
+    s.update(glass_pixels=int(glass.sum()), max_clear=stats(a, b, ~glass)["max"],
+             mean_err=float((b - a)[glass].mean()), rms_glass=float(np.sqrt(((b - a)[glass] ** 2).mean())),
+             rms_pred_all=0.074 / math.sqrt(n_spp), mean_z=float(mean_z), bin_z=bin_z,
+             max_abs_z=float(np.abs(z).max()), mean_z2=float((z**2).mean()))
+    report(record_property, "glass", s)
+    assert glass.sum() > 200 and (q > 0.2).sum() > 20 and (q < 0.1).sum() > 20  # bright rim, dark centre
+    assert s["max_clear"] < 1e-4  # background and black quads: exact
+    assert s["rms"] < 1.5 * 0.074 / math.sqrt(n_spp)
+    assert abs(mean_z) < 4 and all(abs(v) < 4 for v in bin_z)  # no bias, overall or by radius
+    assert s["mean_z2"] < 1.2 and s["max_abs_z"] < 6  # no pixel far outside its noise
+
+
+# ----------------------------------------------------------------------------- (4) meshes
+
+
+def test_triangle_meshes_flat_and_smooth(tmp_path, record_property):
+    """Two icospheres (320 faces) read from a PLY file, one flat and one smooth (trimesh's
+    vertex normals on both sides), rotated, scaled and moved, on a floor, under a point and a
+    directional light; direct integrator, centre sampler.  Mitsuba gets the transformed
+    triangles (and for the smooth one their vertex normals) as a PLY file from the bridge."""
+    trimesh = pytest.importorskip("trimesh")
+    trimesh.creation.icosphere(subdivisions=2).export(tmp_path / "ico.ply")
+    smooth = {"type": "mesh", "file": "ico.ply", "material": "b", "smooth": True,
+              "transform": {"scale": 0.6, "rotate": [0, 1, 1, -40], "translate": [0.75, 0.6, 0.2]}}
+    doc = {"camera": {"eye": [0, 1.6, 4], "look_at": [0, 0.5, 0], "up": [0, 1, 0], "fov": 36,
+                      "width": 64, "height": 48},
+           "materials": {"floor": {"rho": 0.6}, "a": {"rho": [0.8, 0.3, 0.2]}, "b": {"rho": [0.2, 0.5, 0.8]}},
+           "shapes": [FLOOR,
+                      {"type": "mesh", "file": "ico.ply", "material": "a",
+                       "transform": {"scale": 0.6, "rotate": [1, 1, 0, 25], "translate": [-0.75, 0.6, 0]}},
+                      smooth],
+           "lights": [{"type": "point", "position": [1.0, 3.0, 2.5], "power": 250},
+                      {"type": "directional", "direction": [-1, 1.2, 0.8], "irradiance": 0.7}]}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=tmp_path)
+    faceted = dict(doc, shapes=doc["shapes"][:2] + [dict(smooth, smooth=False)])
+    smooth_matters = np.abs(b - mitsuba(faceted, base_dir=tmp_path)).max(-1) > 0.01
+    s = stats(a, b)
+    s["smooth_vs_flat_pixels"] = int(smooth_matters.sum())
+    report(record_property, "meshes", s)
+    assert smooth_matters.sum() > 100  # the smooth normals change the shading: they are tested
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["over_1e-4"] <= 0.01 * s["pixels"]
+    assert s["rms"] < 2e-5
