@@ -84,26 +84,36 @@ class FitResult:
 
 
 def _result_text(result) -> str:
-    for name, item in optx.RESULTS._name_to_item.items():
+    """optimistix's ``RESULTS`` item as ``name`` or ``name: message``."""
+    for name, item in getattr(optx.RESULTS, "_name_to_item", {}).items():
         if bool(result == item):
             message = optx.RESULTS[result]
             return name if not message else f"{name}: {message}"
-    return str(result)
-
-
-def _metrics(state):
-    """(loss, gradient) at the solver's current accepted iterate, read from its state."""
-    info = state.f_info
-    if hasattr(info, "residual"):  # Gauss-Newton family: residual and Jacobian operator
-        return 0.5 * jnp.sum(info.residual ** 2), info.jac.transpose().mv(info.residual)
-    return info.f, info.grad  # quasi-Newton: loss and gradient
+    return optx.RESULTS[result] or "successful"
 
 
 class _OptxDriver:
-    """An optimistix solver stepped from Python: one compiled ``step`` reused for every iteration and fit."""
+    """An optimistix solver stepped from Python: one compiled ``step`` reused for every iteration and fit.
 
-    def __init__(self, solver, fn):
-        self.solver, self.fn = solver, fn
+    ``fn`` returns residuals (least-squares solvers) or the scalar loss (minimisers).
+    """
+
+    def __init__(self, solver, fn, least_squares: bool):
+        self.solver, self.fn, self.least_squares = solver, fn, least_squares
+
+    def _metrics(self, y, args, state):
+        """(loss, gradient) at the accepted iterate ``y``: read from the solver's state where it keeps them
+        (Gauss-Newton family: residual and Jacobian; quasi-Newton: value and gradient), else recomputed."""
+        info = getattr(state, "f_info", None)
+        if self.least_squares and hasattr(info, "residual") and hasattr(info, "jac"):
+            return 0.5 * jnp.sum(info.residual ** 2), info.jac.transpose().mv(info.residual)
+        if not self.least_squares and hasattr(info, "f") and hasattr(info, "grad"):
+            return info.f, info.grad
+
+        def loss(u):
+            out, _ = self.fn(u, args)
+            return 0.5 * jnp.sum(out ** 2) if self.least_squares else out
+        return jax.value_and_grad(loss)(y)
 
     @eqx.filter_jit
     def init(self, y, args):
@@ -117,7 +127,7 @@ class _OptxDriver:
         terminate, result = self.solver.terminate(self.fn, new_y, args, {}, state, _TAGS)
         finite = jnp.all(jnp.isfinite(new_y))
         result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
-        loss, grad = _metrics(state)
+        loss, grad = self._metrics(new_y, args, state)
         return new_y, eqx.partition(state, eqx.is_array)[0], terminate, result, loss, jnp.linalg.norm(grad)
 
     def run(self, y0, args, max_steps, on_step):
@@ -183,9 +193,9 @@ def _driver(solver: str, rtol: float, atol: float, learning_rate: float, n: int,
         def loss(u, args):
             r, _ = fn(u, args)
             return 0.5 * jnp.sum(r ** 2), None
-        return _OptxDriver(optx.BFGS(rtol, atol), loss)
+        return _OptxDriver(optx.BFGS(rtol, atol), loss, least_squares=False)
     cls = {"lm": optx.LevenbergMarquardt, "gauss-newton": optx.GaussNewton, "dogleg": optx.Dogleg}[solver]
-    return _OptxDriver(cls(rtol, atol), fn)
+    return _OptxDriver(cls(rtol, atol), fn, least_squares=True)
 
 
 # ----------------------------------------------------------------------------- fit
@@ -213,9 +223,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     bound); defaults ``(0, 1)`` for colours, ``(1, 4)`` for ``eta``, ``> 0`` otherwise.
     ``rtol``/``atol``: optimistix's Cauchy termination (defaults 1e-6/1e-9 in float64,
     1e-4/1e-6 in float32). ``spp``, ``max_depth`` and ``render_options`` (``sampler``, ``seed``,
-    ``fresnel``, ``branching``, ``capacity``) go to :func:`jaxrt.render`. ``noise_sigma``: the
-    known noise standard deviation of the (weighted) residuals; default: estimated as
-    ``RSS / (n - k)``. ``callback(Iteration)`` runs after every step.
+    ``fresnel``, ``branching``, ``capacity``, ``accel``, ``tile``) go to :func:`jaxrt.render`.
+    ``noise_sigma``: the known noise standard deviation of the (weighted) residuals; default:
+    estimated as ``RSS / (n - k)``. ``callback(Iteration)`` runs after every step.
 
     Raises :class:`FitError` (a ``ValueError`` with a one-line message) on bad input, including
     a parameter that no pixel depends on at the start. Ctrl-C during the iterations stops them
@@ -246,9 +256,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
                 raise FitError(f"parameter {c.path!r} is not in scene {i} ({s.file or 'views must share materials'})")
     x0, nudged = _params.initial_values(comps, scenes[0].params, init)
     warnings += nudged
-    tgts, sqrtws, names = prepare_targets(scenes, targets, mask, weights, warnings)
+    tgts, sqrtws, _ = prepare_targets(scenes, targets, mask, weights, warnings)
     render_kw = dict(render_options or {})
-    unknown = set(render_kw) - {"sampler", "seed", "fresnel", "branching", "capacity"}
+    unknown = set(render_kw) - {"sampler", "seed", "fresnel", "branching", "capacity", "accel", "tile"}
     if unknown:
         raise FitError(f"render_options: unknown option(s) {', '.join(sorted(unknown))}")
     render_kw.update(spp=spp, max_depth=max_depth)
@@ -257,12 +267,15 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
         ev0 = problem.evaluate(x0)
     except ValueError as e:  # jaxrt's checks of spp, max_depth, sampler, ...
         raise FitError(str(e)) from None
-    _check_start(ev0, comps, names, warnings)
+    _check_start(ev0, comps)
 
     kind, lo, hi = _params.constraint_arrays(comps)
     dtype = problem.dtype
-    args = (jnp.asarray(problem.token, jnp.int32), jnp.asarray(kind), jnp.asarray(lo, dtype), jnp.asarray(hi, dtype))
-    u0 = jnp.asarray(_params.to_unconstrained(comps, x0), dtype)
+    # The solvers' own arithmetic is tiny (a QR of n x k): it runs on the CPU, and its host callback runs the
+    # renderer on the default device, so an accelerator is never re-entered from inside its own program.
+    cpu = jax.devices("cpu")[0]
+    args = jax.device_put((np.int32(problem.token), kind, lo.astype(dtype), hi.astype(dtype)), cpu)
+    u0 = jax.device_put(_params.to_unconstrained(comps, x0).astype(dtype), cpu)
     driver = _driver(solver, rtol, atol, float(learning_rate), problem.n, len(comps), np.dtype(dtype).name)
 
     hist = {"loss": [ev0.loss], "grad": [float(np.linalg.norm((ev0.J * _dxdu(comps, u0)).T @ ev0.r))],
@@ -305,10 +318,11 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     warnings += unc.warnings
     if ev is not None and any(d > 0 for d in ev.dropped):
         warnings.append(f"the wavefront capacity dropped path weight ({max(ev.dropped):.3g} per sample); the "
-                        "renders are approximate: pass render_options={'capacity': 2} or {'branching': 'tree'}")
+                        "renders are approximate: raise render_options={'capacity': ...} or use {'branching': 'tree'}")
     success = result.startswith("successful")
     if not success and result != "interrupted":
-        warnings.append(f"the solver stopped without converging: {result}")
+        warnings.append(f"the solver stopped without converging ({result.split(':')[0]}) after "
+                        f"{len(hist['loss']) - 1} steps")
     return FitResult(
         recovered=_params.by_path(comps, x_hat), initial=_params.by_path(comps, x0),
         stderr=_params.by_path(comps, unc.stderr), loss_history=hist["loss"], grad_norm_history=hist["grad"],
@@ -325,15 +339,12 @@ def _dxdu(comps: Sequence[Component], u) -> np.ndarray:
     return np.array([c.constraint.derivative(v) for c, v in zip(comps, np.asarray(u, np.float64))])
 
 
-def _check_start(ev, comps: Sequence[Component], names: Sequence[str], warnings: list[str]) -> None:
+def _check_start(ev, comps: Sequence[Component]) -> None:
     """Refuse a start whose render is not finite or that some fitted parameter does not affect at all."""
     if not np.all(np.isfinite(ev.r)) or not np.all(np.isfinite(ev.J)):
         raise FitError("the render or its derivatives at the start values are not finite (please report this)")
     dead = [c.name for c, col in zip(comps, ev.J.T) if not np.any(col != 0)]
     if dead:
-        hints = []
-        for c in comps:
-            if c.name in dead:
-                hints.append(_params.hint(c.base))
-        raise FitError(f"no pixel depends on {', '.join(dead)} at the start values (its Jacobian column is 0): "
-                       f"{'; '.join(dict.fromkeys(hints))}")
+        hints = dict.fromkeys(f"{c.base}: {_params.hint(c.base)}" for c in comps if c.name in dead)
+        raise FitError(f"no pixel depends on {', '.join(dead)} at the start values (its Jacobian column is 0); "
+                       f"{'; '.join(hints)}")

@@ -28,7 +28,7 @@ import numpy as np
 INTERVAL, POSITIVE = 0, 1
 NUDGE = 1e-3
 COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")
-_PATH = re.compile(r"^(?P<base>[^\[\]]+?)(\[(?P<channel>\d+)\])?$")
+_PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>\d+)\])?$")
 
 
 class FitError(ValueError):
@@ -92,17 +92,20 @@ def default_constraint(base: str) -> Constraint:
 
 
 def hint(base: str) -> str:
-    """What usually makes ``base`` invisible, for warnings and errors."""
+    """What usually makes ``base`` invisible: a question for warnings and errors."""
     field = field_of(base)
+    mat = f"material {base.rsplit('.', 1)[0]!r}" if "." in base and not base.startswith("lights[") else base
     if field in ("rho_s", "p"):
-        return f"{base}: is a highlight of this material visible (light, view and surface in the right place)?"
+        return f"is a highlight of {mat} in view?"
     if field == "eta":
-        return f"{base}: is something with detail seen through the glass (and rho_t or rho_r non-zero)?"
+        return f"is something with detail seen through {mat} (rho_t or rho_r non-zero)?"
     if field == "rho_r":
-        return f"{base}: is anything reflected in this material visible?"
+        return f"is anything reflected in {mat} in view?"
     if field == "rho_t":
-        return f"{base}: is anything seen through this material?"
-    return f"{base}: is a surface with this material visible and lit?"
+        return f"is anything seen through {mat}?"
+    if field in ("ambient", "background", "power", "irradiance"):
+        return f"does {base} reach any visible pixel?"
+    return f"is a surface of {mat} visible and lit?"
 
 
 def forward(u, kind, lo, hi):

@@ -95,22 +95,22 @@ def uncertainty(ev, comps: Sequence[Component], n_used: int, noise_sigma: Option
     sc = scales(comps, ev.x)
     ref = max(float(np.max(np.abs(w * t))) for t, w in zip(targets, sqrtws)) or 1.0
     effect = np.max(np.abs(J), axis=0) * sc if J.size else np.zeros(k)
-    weak = []
-    for i, c in enumerate(comps):
-        if effect[i] < WEAK * ref:
-            weak.append(i)
-            warnings.append(f"{c.name} is not identifiable from these targets: a {sc[i]:.3g} change moves no pixel by "
-                            f"more than {effect[i] / ref:.1e} of the brightest target value ({hint(c.base)})")
+    weak = [i for i in range(k) if effect[i] < WEAK * ref]
+    for path, members in _group(comps, weak):
+        i = members[0]
+        warnings.append(f"{path} is not identifiable from these targets: a change of {sc[i]:.3g} moves no pixel by "
+                        f"more than {max(effect[j] for j in members) / ref:.1e} of the brightest target value; "
+                        f"{hint(comps[i].base)}")
     _, sn, vtn = np.linalg.svd(J * sc, full_matrices=False)
     cond_scaled = _cond(sn)
     if k > 1 and (cond_scaled is None or cond_scaled > SINGULAR):
-        weakest = vtn[-1]
+        weakest = vtn[-1] * np.sign(vtn[-1][np.argmax(np.abs(vtn[-1]))])
         order = [i for i in np.argsort(-np.abs(weakest)) if abs(weakest[i]) >= 0.3]
-        combo = " ".join(f"{'+' if weakest[i] >= 0 else '-'} {abs(weakest[i]):.2f}*{names[i]}" for i in order)
-        what = "singular" if cond_scaled is None else f"near-singular (condition number {cond_scaled:.2e})"
-        warnings.append(f"J^T J is {what} with each parameter scaled by its characteristic change: the combination "
-                        f"{combo.lstrip('+ ')} is not determined by these targets; "
-                        f"{', '.join(names[i] for i in order)} cannot be told apart")
+        if not set(order) <= set(weak):
+            combo = " ".join(f"{'+' if weakest[i] >= 0 else '-'} {abs(weakest[i]):.2f}*{names[i]}" for i in order)
+            what = "singular" if cond_scaled is None else f"near-singular (condition number {cond_scaled:.2e})"
+            warnings.append(f"J^T J is {what} with each parameter scaled by its characteristic change: these "
+                            f"targets do not determine the combination {combo[2:]}")
     for i, c in enumerate(comps):
         if i in weak:
             continue
@@ -125,13 +125,23 @@ def uncertainty(ev, comps: Sequence[Component], n_used: int, noise_sigma: Option
     return Uncertainty(stderr, cond, cond_scaled, cov, sigma, warnings)
 
 
+def _group(comps: Sequence[Component], members: Sequence[int]):
+    """Indices grouped by the user's path; a path whose components are all listed is named as a whole."""
+    out: dict[str, list[int]] = {}
+    for i in members:
+        out.setdefault(comps[i].path, []).append(i)
+    for path, idx in out.items():
+        whole = len(idx) == sum(c.path == path for c in comps)
+        yield (path if whole else ", ".join(comps[i].name for i in idx)), idx
+
+
 # ----------------------------------------------------------------------------- output files
 
 
-def atomic_write(path: str, write, suffix: Optional[str] = None) -> None:
+def atomic_write(path: str, write) -> None:
     """Write through a temporary file beside ``path`` and rename, so ``path`` is whole or untouched."""
     d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix or os.path.splitext(path)[1], dir=d)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
     os.close(fd)
     try:
         write(tmp)
@@ -142,7 +152,22 @@ def atomic_write(path: str, write, suffix: Optional[str] = None) -> None:
         raise
 
 
+def _json_safe(x):
+    """NaN and infinities (not JSON) become null; NumPy scalars become Python numbers."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
 def write_json(path: str, data: dict) -> None:
+    data = _json_safe(data)
+
     def write(tmp):
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=2, allow_nan=False)
@@ -217,3 +242,16 @@ def table(result, truth: Optional[dict] = None) -> str:
         cells += [fmt(result.initial[path]), fmt(result.recovered[path]), fmt(result.stderr[path])]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
+    """RESULT.json (with ``extra`` keys), the residual images and the convergence plot, each atomically."""
+    files = outputs(path, len(result.residual_images))
+    data = result.to_dict()
+    data.update(extra or {})
+    data["files"] = files
+    if result.residual_images:
+        write_residual_images(files["residual_exr"], files["residual_png"], result.residual_images)
+    plot_convergence(files["convergence_png"], result)
+    write_json(path, data)
+    return [path] + files["residual_exr"] + files["residual_png"] + [files["convergence_png"]]

@@ -24,7 +24,7 @@ import math
 import os
 import threading
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -241,7 +241,6 @@ class Problem:
     _lock = threading.Lock()
 
     def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict):
-        self.comps = list(comps)
         self.k = len(comps)
         kw = tuple(sorted((a, b) for a, b in render_kw.items() if b is not None))
         dtype = jnp.result_type(float)
@@ -262,7 +261,6 @@ class Problem:
         self.n_used = int(np.count_nonzero(self.sqrtw))
         self.shapes = [np.shape(t) for t in targets]
         self.interrupted = False
-        self.evaluations = 0
         with Problem._lock:
             self.token = next(Problem._tokens)
 
@@ -276,7 +274,6 @@ class Problem:
                 r, jac, d = program(xp, idx, base, t, w)
                 rs.append(np.asarray(r)), js.append(np.asarray(jac)[:, :self.k]), dropped.append(float(d))
                 sizes.add(size)
-        self.evaluations += 1
         return Evaluation(x, np.concatenate(rs), np.concatenate(js), dropped)
 
     def images(self, ev: Evaluation) -> list[np.ndarray]:

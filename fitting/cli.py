@@ -138,28 +138,12 @@ def print_iteration(it) -> None:
           f"{it.elapsed:8.2f} s", flush=True)
 
 
-def write_outputs(path: str, result, extra: dict | None = None) -> list[str]:
-    """RESULT.json, residual images and the convergence plot, each written atomically."""
-    from . import _report
-
-    files = _report.outputs(path, len(result.residual_images))
-    data = result.to_dict()
-    data.update(extra or {})
-    data["files"] = {"residual_exr": files["residual_exr"], "residual_png": files["residual_png"],
-                     "convergence_png": files["convergence_png"]}
-    if result.residual_images:
-        _report.write_residual_images(files["residual_exr"], files["residual_png"], result.residual_images)
-    _report.plot_convergence(files["convergence_png"], result)
-    _report.write_json(path, data)
-    return [path] + files["residual_exr"] + files["residual_png"] + [files["convergence_png"]]
-
-
 def fit_command(args) -> int:
     import jaxrt
 
     from ._fit import fit
     from ._params import FitError
-    from ._report import table
+    from ._report import table, write_outputs
     from .demo import default_scene_path
 
     out_dir = os.path.dirname(os.path.abspath(args.output))

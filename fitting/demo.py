@@ -47,7 +47,7 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 1, solver
     import jaxrt
 
     from ._fit import fit
-    from ._report import table
+    from ._report import table, write_outputs
     from ._residuals import render
 
     t0 = time.perf_counter()
@@ -65,13 +65,17 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 1, solver
     printer("")
     errs = {p: _relative_error(truth[p], result.recovered[p]) for p in TRUE_PATHS}
     printer("relative error: " + ", ".join(f"{p} {e:.1e}" for p, e in errs.items()))
+    eta_off = abs(result.recovered["glass.eta"] - truth["glass.eta"])
+    se = result.stderr["glass.eta"]
+    if errs["glass.eta"] > 1e-6:
+        within = "within" if se is not None and eta_off <= 3 * se else "outside"
+        printer(f"note: glass.eta is {eta_off:.2g} off ({within} 3 standard errors): point-sample derivatives miss "
+                "the shadow edges and the horizon that move through the glass with eta (--spp 4 reduces it)")
     printer(f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps; fit {result.wall_time_s:.1f} s, "
             f"total {time.perf_counter() - t0:.1f} s")
     for w in result.warnings:
         printer(f"warning: {w}")
     if out:
-        from .cli import write_outputs
-
         jaxrt.save_image(os.path.join(out, "target.exr"), target)
         jaxrt.save_image(os.path.join(out, "target.png"), target)
         written = write_outputs(os.path.join(out, "result.json"), result,

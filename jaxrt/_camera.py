@@ -55,7 +55,7 @@ def camera_rays(camera, sampler: str, spp: int, key, dtype, row0=0, rows=None):
     off = offsets(sampler, spp, key, pixels, dtype).reshape(rows, w, -1, 2)
     x = jnp.arange(w, dtype=dtype)[None, :, None] + off[..., 0]
     y = row.astype(dtype)[:, None, None] + off[..., 1]
-    tan = math.tan(math.radians(camera.fov) / 2)
+    tan = jnp.tan(jnp.radians(jnp.asarray(camera.fov, dtype)) / 2)
     a = (2.0 * x / w - 1.0) * (tan * w / h)
     b = (1.0 - 2.0 * y / h) * tan
     d = normalize(forward + a[..., None] * right + b[..., None] * true_up).reshape(-1, 3)

@@ -47,7 +47,6 @@ class Plan:
     spp: int
     sampler: str
     max_depth: int
-    epsilon: float
     branching: str
     capacity: int  # rays per level for "wavefront"
     ambient: bool
@@ -58,6 +57,7 @@ class Plan:
     fresnel: tuple[str, ...]  # per material
     can_reflect: tuple[bool, ...]  # per material: a mirror ray can carry weight
     can_refract: tuple[bool, ...]
+    accel: str = "brute"  # how patches are searched: "brute", "bvh" or "embree" (geometry._patch.resolve)
 
     @property
     def uses_fresnel(self) -> bool:
@@ -83,7 +83,7 @@ class Materials(NamedTuple):
     eta: jnp.ndarray  # (M,)
 
 
-def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v):
+def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v, eps):
     """Ambient, Lambert and Phong at the hits (shadow rays included)."""
     m = surf.material
     rho = mats.rho[m]
@@ -94,8 +94,7 @@ def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v):
         return out
     rho_s, p = mats.rho_s[m], mats.p[m]
     for inc in _lights.incident(scene.lights, params, surf.x):
-        eps = plan.epsilon
-        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps)
+        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps, plan.accel)
         vis = jnp.where(blocked, 0.0, 1.0)[:, None]
         if plan.diffuse:
             out = out + vis * _shading.lambert(rho, inc.li, hit_n, inc.l)
@@ -104,9 +103,9 @@ def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v):
     return out
 
 
-def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, depth: int, key):
+def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key):
     """Shade one level; return its contribution per ray and the candidate children."""
-    hit = closest_hit(scene.geometry, rays.o, rays.d, tmin)
+    hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel)
     surf = surface(scene.geometry, hit, rays.o, rays.d)
     missed = hit.kind == MISS
     v = -rays.d
@@ -114,7 +113,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, depth: 
     sign = jnp.where(inside, -1.0, 1.0)[:, None]
     ng = surf.ng * sign
     n = jnp.where((dot(surf.ns, ng) < 0)[:, None], -surf.ns, surf.ns)
-    local = _local(plan, scene, mats, params, surf, n, v)
+    local = _local(plan, scene, mats, params, surf, n, v, eps)
     radiance = jnp.where(missed[:, None], params["background"], local)
     contrib = jnp.where(rays.alive[:, None], rays.w * radiance, 0.0)
     if depth >= plan.max_depth or not (plan.mirror or plan.refract):
@@ -200,10 +199,11 @@ def _next_level(plan: Plan, children, key, offset):
     return _sample_branch(children, key, offset), zero
 
 
-def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, offset=0):
+def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits.
 
-    ``offset`` is the global index of the batch's first camera sample (for tiles and shards),
+    ``eps`` is the ray offset against self-intersection (a traced scalar, so scenes of
+    different sizes share one compiled program). ``offset`` is the global index of the batch's first camera sample (for tiles and shards),
     so random choices depend only on the sample, not on how the image is split.
 
     Levels whose ray batches have the same size (all levels after the first, except in the
@@ -214,9 +214,9 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, offset=0)
     dropped = jnp.zeros((), rays.o.dtype)
 
     def level(rays, radiance, depth, key, last, first=False):
-        tmin = 0.0 if first else plan.epsilon
-        body = lambda s, m, p, r, k: _level(plan, s, m, p, r, tmin, plan.max_depth if last else 0, k)
-        contrib, children = jax.checkpoint(body)(scene, mats, params, rays, jax.random.fold_in(key, depth))
+        body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
+                                                plan.max_depth if last else 0, k)
+        contrib, children = jax.checkpoint(body)(scene, mats, params, rays, eps, jax.random.fold_in(key, depth))
         radiance = radiance.at[rays.sample].add(contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 import weakref
@@ -14,7 +15,8 @@ from jaxtyping import Array, Float
 
 from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
-from ._scene import FRESNEL, SAMPLERS, Scene, default_sampler, sampler_problem
+from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
+from .geometry._patch import resolve as resolve_accel
 
 DEFAULT_CAPACITY = 2.0  # wavefront rays per level per camera ray: level 1 is always exact
 _PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>[0-2])\])?$")
@@ -52,7 +54,7 @@ def merge(scene: Scene, overrides: Optional[Mapping[str, Array]], dtype) -> dict
 
 
 def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None, fresnel=None,
-              branching=None, capacity=None) -> Plan:
+              branching=None, capacity=None, accel=None) -> Plan:
     """Choose the program's structure from the scene and the names of the varied parameters."""
     s = scene.settings
     varied = {split_path(scene, p)[0] for p in varied}
@@ -89,12 +91,13 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     n0 = scene.camera.width * scene.camera.height * spp
     cap = int(np.ceil((DEFAULT_CAPACITY if capacity is None else capacity) * n0))
     return Plan(
-        spp=spp, sampler=sampler, max_depth=depth, epsilon=float(s.epsilon), branching=branching,
+        spp=spp, sampler=sampler, max_depth=depth, branching=branching,
         capacity=max(cap, 1),
         ambient=any_rho and live("ambient"), diffuse=lights and any_rho,
         phong=lights and any(live(f"{m}.rho_s") for m in names),
         mirror=any(can_reflect), refract=any(can_refract),
         fresnel=fres, can_reflect=can_reflect, can_refract=can_refract,
+        accel=resolve_accel(scene.geometry.patches, accel or "auto"),
     )
 
 
@@ -125,8 +128,9 @@ def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
     n = o.shape[0]
     rays = Rays(o, d, jnp.ones((n, 3), dtype), jnp.arange(n, dtype=jnp.int32), jnp.ones((n,), bool))
     offset = row0 * cam.width * plan.spp
+    eps = jnp.asarray(scene.epsilon, dtype)
     radiance, dropped = trace(plan, scene, _materials(scene, params, dtype), params, rays,
-                              jax.random.fold_in(key, 1), offset)
+                              jax.random.fold_in(key, 1), eps, offset)
     image = radiance.reshape(rows, cam.width, plan.spp, 3).mean(axis=2)
     return image, dropped
 
@@ -163,8 +167,11 @@ def _on_device(scene: Scene, dtype) -> Scene:
     key = (id(scene), np.dtype(dtype).name)
     hit = _device_scenes.get(key)
     if hit is None or hit[0]() is not scene:
+        # drop what the program does not read (file name, render settings: they are in the
+        # plan), so scenes that differ only there share one compiled program
+        light = dataclasses.replace(scene, file=None, settings=Settings())
         with jax.ensure_compile_time_eval():  # concrete arrays even when render() is traced (jit, grad)
-            dev = _cast(scene, dtype)
+            dev = _cast(light, dtype)
         ref = weakref.ref(scene, lambda _, key=key: _device_scenes.pop(key, None))
         _device_scenes[key] = hit = (ref, dev)
     return hit[1]
@@ -174,7 +181,7 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
            max_depth: Optional[int] = None, sampler: Optional[str] = None, seed: Optional[int] = None,
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,
            tile: Optional[int] = None, mesh=None, progress: Optional[bool] = None,
-           return_info: bool = False) -> Float[Array, "H W 3"]:
+           accel: Optional[str] = None, return_info: bool = False) -> Float[Array, "H W 3"]:
     """Render ``scene`` as a ``(height, width, 3)`` linear RGB image.
 
     ``params`` (possibly partial, paths as in :func:`parameters`, single channels as
@@ -194,11 +201,16 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     The image is the same, to rounding, whichever way it is split: random numbers depend only
     on the seed and the pixel sample.
 
+    ``accel`` chooses how triangles and quads are searched: ``"auto"`` (default: brute force
+    for a few patches, else Embree on CPU when ``embreex`` is installed, else the BVH built at
+    load), ``"bvh"``, ``"embree"`` or ``"brute"``. The image is the same on every route, to
+    rounding.
+
     Differentiable in ``params`` with ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and friends.
     """
     dtype = jnp.result_type(float)
     plan = make_plan(scene, tuple(params or ()), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
-                     branching=branching, capacity=capacity)
+                     branching=branching, capacity=capacity, accel=accel)
     merged = merge(scene, params, dtype)
     seed = jnp.asarray(scene.settings.seed if seed is None else seed, jnp.uint32)
     dev = _on_device(scene, dtype)
@@ -306,8 +318,10 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
             rep = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
             stacked_scene, stacked_params = jax.tree.map(rep, (stacked_scene, stacked_params))
         sh = NamedSharding(mesh, P(mesh.axis_names[0]))
-        stacked_scene, stacked_params = jax.tree.map(
-            lambda x: jax.lax.with_sharding_constraint(x, sh) if isinstance(x, jax.core.Tracer)
-            else jax.device_put(x, sh), (stacked_scene, stacked_params))
-        return jax.jit(fn, out_shardings=sh)(stacked_scene, stacked_params)[:b]
+
+        def fn_sharded(sc, p):  # views split over the devices; XLA partitions the vmapped batch
+            sc, p = jax.lax.with_sharding_constraint((sc, p), sh)
+            return jax.lax.with_sharding_constraint(fn(sc, p), sh)
+
+        return jax.jit(fn_sharded)(stacked_scene, stacked_params)[:b]
     return jax.jit(fn)(stacked_scene, stacked_params)

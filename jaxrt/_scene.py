@@ -20,6 +20,7 @@ from jaxtyping import Array, Float
 from ._errors import SceneError
 from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
+from .geometry._patch import accelerate
 from .geometry._mesh import load_mesh
 
 MATERIAL_FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")
@@ -43,7 +44,7 @@ class Camera(eqx.Module):
     eye: Float[Array, "3"]
     look_at: Float[Array, "3"]
     up: Float[Array, "3"]
-    fov: float = eqx.field(static=True)
+    fov: Float[Array, ""]  # a value: cameras with other fields of view share one program
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
 
@@ -68,6 +69,7 @@ class Scene(eqx.Module):
     geometry: Geometry
     lights: Lights
     params: dict[str, np.ndarray]
+    epsilon: np.ndarray  # the ray offset (a value, not structure: it does not change the program)
     materials: tuple[str, ...] = eqx.field(static=True)
     fresnel: tuple[str, ...] = eqx.field(static=True)
     settings: Settings = eqx.field(static=True)
@@ -123,7 +125,7 @@ class _Loader:
         points.append(np.asarray(camera.eye)[None])
         settings = self.settings(doc.get("render", {}), np.concatenate([np.reshape(p, (-1, 3)) for p in points]))
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
-                     materials=names, fresnel=fresnel, settings=settings, file=r.file)
+                     epsilon=np.asarray(settings.epsilon), materials=names, fresnel=fresnel, settings=settings, file=r.file)
 
     def camera(self, c: Any) -> Camera:
         r = self.r
@@ -164,8 +166,6 @@ class _Loader:
             half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
             scale = float(np.max(np.abs(half)))
             epsilon = 2e-4 * scale * float(np.linalg.norm(half / scale)) if scale > 0 else 1e-4
-            if not math.isfinite(epsilon):
-                raise r.fail("shapes", "the scene's bounding box is too large for a default render.epsilon")
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
     def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -273,6 +273,7 @@ class _Loader:
         if pat["material"]:
             patches = Patches(*(np.concatenate(pat[k]) for k in ("v0", "e1", "e2", "normals")),
                               np.concatenate(pat["quad"]), np.concatenate(pat["material"]).astype(np.int32))
+            patches = accelerate(patches)  # BVH and Embree key, built once here
         return spheres, planes, patches, points
 
     @staticmethod

@@ -41,7 +41,7 @@ class Reader:
         return {k: v for k, v in value.items() if not k.startswith("_")}
 
     def number(self, value: Any, field: str, *, gt: float | None = None, ge: float | None = None,
-               lt: float | None = None, le: float | None = None) -> float:
+               lt: float | None = None) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(field, f"expected a number, got {_describe(value)}")
         try:
@@ -56,8 +56,6 @@ class Reader:
             raise self.fail(field, f"must be >= {ge:g}, got {x:g}")
         if lt is not None and not x < lt:
             raise self.fail(field, f"must be < {lt:g}, got {x:g}")
-        if le is not None and not x <= le:
-            raise self.fail(field, f"must be <= {le:g}, got {x:g}")
         return x
 
     def integer(self, value: Any, field: str, *, ge: int | None = None) -> int:

@@ -345,7 +345,7 @@ def test_shadow_rays_ignore_hits_nearer_than_epsilon():
 PLAN_DOC = doc([FLOOR, {"type": "sphere", "center": [0, 1, 0], "radius": 1, "material": "plastic"}],
                {"floor": {"rho": 0.5, "rho_r": 0.3}, "plastic": {"rho": [0.6, 0.1, 0.1], "rho_s": 0}},
                [{"type": "point", "position": [2, 4, 3], "power": 100}], eye=(0, 2, 5), look_at=(0, 0.5, 0),
-               up=(0, 1, 0), fov=50, width=9, height=7, render={"max_depth": 2})
+               up=(0, 1, 0), fov=50, width=9, height=7, render={"max_depth": 1})
 
 
 def test_plan_leaves_out_unused_terms_unless_varied():

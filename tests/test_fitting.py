@@ -12,7 +12,6 @@ shadows fall far outside the view), so the point-sample derivatives in eta are e
 from __future__ import annotations
 
 import json
-import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -198,7 +197,7 @@ def test_no_highlight_warns_rho_s_and_p_not_identifiable(quads):
     assert rel_err(QUAD_TRUE["plastic.rho"], res.recovered["plastic.rho"]) < 1e-4
     text = "\n".join(res.warnings)
     assert "plastic.rho[" not in text
-    assert "plastic.rho_s[0] is not identifiable" in text
+    assert "plastic.rho_s is not identifiable" in text
     assert "plastic.p is not identifiable" in text
     assert "highlight" in text
 

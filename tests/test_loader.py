@@ -4,6 +4,7 @@ the field path and the problem), plus a property test on random and mutated docu
 import copy
 import json
 import math
+import os
 
 import hypothesis.strategies as st
 import numpy as np
@@ -289,6 +290,9 @@ ERRORS = [
     (("shapes", 1), {"type": "sphere", "center": [1e308, 0, 0], "radius": 1e308, "material": "glass"}, "shapes[1]",
      "overflow"),
     (CAM, {**VALID["camera"], "eye": [1e308, 0, 0], "look_at": [-1e308, 0, 0]}, "camera.look_at", "overflow"),
+    (("shapes", 3), {"type": "quad", "corner": [1e308, 0, 0], "edge1": [1e308, 0, 0], "edge2": [0, 1, 0],
+                     "material": "glass"}, "shapes[3]", "overflow"),
+    (("shapes", 4, "vertices"), [[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]], "shapes[4]", "overflow"),
 ]
 
 
@@ -305,23 +309,98 @@ def test_error_names_file_field_and_problem(scene_dir, path, value, field, probl
     assert problem in err.problem, str(err)
 
 
-def test_every_loader_error_path_is_covered():
-    """Each ``raise`` in the loader modules is exercised by some case above (a crude but honest census)."""
+# mesh cases beyond VALID's two meshes (test_meshes.py checks each of these messages in detail)
+_TRI = {"type": "mesh", "vertices": [[1, 0, 0], [0, 1, 0], [1, 1, 1]], "faces": [[0, 1, 2]], "material": "floor"}
+MESH_CASES = [
+    {**_TRI, "file": "tet.obj"},
+    {k: v for k, v in _TRI.items() if k != "faces"},
+    {**_TRI, "vertices": [[0, 0, 0], [1, 0, 0], [0, 0, 10**400]]},
+    {**_TRI, "faces": []},
+    {**_TRI, "faces": [[0, 1, -1]]},
+    {**_TRI, "faces": [[0, 1, 2.5]]},
+    {**_TRI, "faces": [[0, 1, 2**70]]},
+    {**_TRI, "vertices": 1},
+    {**_TRI, "transform": {"matrix": np.eye(4).tolist(), "scale": 2}},
+    {**_TRI, "transform": {"matrix": np.eye(4)[:3].tolist()}},
+    {**_TRI, "transform": {"matrix": np.diag([1, 1, 0, 1.0]).tolist()}},
+    {**_TRI, "transform": {"scale": 0}},
+    {**_TRI, "transform": {"rotate": [0, 0, 0, 5]}},
+    {**_TRI, "transform": {"scale": 1e308, "translate": [1e308, 0, 0]}},
+    {**_TRI, "faces": [[0, 1]]},
+    {**_TRI, "vertices": [[0, 0, 0], [1, 0, 0], [0, float("nan"), 0]]},
+    {**_TRI, "vertices": [[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]]},
+    {"type": "mesh", "file": "tet.obj", "material": "floor", "transform": {"scale": 1e308}},
+    {"type": "mesh", "file": "tet.txt", "material": "floor"},
+    {"type": "mesh", "file": "garbage.ply", "material": "floor"},
+    {"type": "mesh", "file": "empty.obj", "material": "floor"},
+    {"type": "mesh", "file": "points.ply", "material": "floor"},
+]
+
+
+def test_every_raise_in_the_loader_is_reached(scene_dir):
+    """Run every error case above under a line tracer: each ``raise`` of the loader modules must run."""
     import inspect
+    import sys
 
     from jaxrt import _scene, _validate
     from jaxrt.geometry import _mesh
 
-    raises = sum(inspect.getsource(m).count("raise r.fail(") + inspect.getsource(m).count("raise self.fail(")
-                 for m in (_scene, _validate, _mesh))
-    # the mesh cases live in test_meshes.py; together they cover more cases than there are raise sites
-    assert len(ERRORS) >= raises, (len(ERRORS), raises)
+    (scene_dir / "garbage.ply").write_text("not a mesh")
+    (scene_dir / "empty.obj").write_text("# nothing")
+    trimesh.PointCloud([[0, 0, 0], [1, 0, 0]]).export(scene_dir / "points.ply")
+    files = {inspect.getsourcefile(m): m for m in (_scene, _validate, _mesh)}
+    hit = set()
+
+    def tracer(frame, event, arg):
+        if frame.f_code.co_filename in files:
+            hit.add((frame.f_code.co_filename, frame.f_lineno))
+            return tracer
+        return None
+
+    docs = [v if p == () else mutated(p, v) for p, v, _, _ in ERRORS]
+    docs += [mutated(("shapes", 1), shape) for shape in MESH_CASES]
+    sys.settrace(tracer)
+    try:
+        for d in docs:
+            (scene_dir / "s.json").write_text(json.dumps(d))
+            try:
+                jaxrt.load_scene(scene_dir / "s.json")
+            except jaxrt.SceneError:
+                pass
+        for text in (b"{", b"\xff", b"[" * 100000):
+            (scene_dir / "t.json").write_bytes(text)
+            try:
+                jaxrt.load_scene(scene_dir / "t.json")
+            except jaxrt.SceneError:
+                pass
+        try:
+            jaxrt.load_scene(scene_dir / "none.json")
+        except jaxrt.SceneError:
+            pass
+        for d in ({"camera": VALID["camera"], "materials": {1: {}}}, {"camera": {**VALID["camera"], 2: 0}}):
+            try:
+                jaxrt.scene_from_dict(d, base_dir=scene_dir)
+            except jaxrt.SceneError:
+                pass
+    finally:
+        sys.settrace(None)
+    missed = []
+    for path in files:
+        lines = open(path).read().splitlines()
+        for no, line in enumerate(lines, 1):
+            defensive = "# defensive" in lines[no - 2] or "unreachable" in line
+            if line.strip().startswith("raise") and (path, no) not in hit and not defensive:
+                missed.append(f"{os.path.basename(path)}:{no}: {line.strip()}")
+    assert not missed, "error paths no test reaches:\n" + "\n".join(missed)
 
 
-def test_non_string_material_names_from_python_dicts():
+def test_non_string_keys_from_python_dicts():
     with pytest.raises(jaxrt.SceneError) as e:
         jaxrt.scene_from_dict({"camera": VALID["camera"], "materials": {1: {}}})
-    assert e.value.field == "materials"
+    assert e.value.field == "materials" and "strings" in e.value.problem
+    with pytest.raises(jaxrt.SceneError) as e:
+        jaxrt.scene_from_dict({"camera": {**VALID["camera"], 2: 0}})
+    assert e.value.field == "camera" and "strings" in e.value.problem
 
 
 def test_extreme_but_finite_inputs_load_with_finite_derived_values():

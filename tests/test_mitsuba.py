@@ -14,6 +14,7 @@ needs many samples, uses ``llvm_ad_rgb`` when it is available.  Ours renders in 
 """
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -22,12 +23,13 @@ pytest.importorskip("mitsuba")
 import jaxrt  # noqa: E402
 from jaxrt import mitsuba as jm  # noqa: E402
 
-LLVM = jm.available("llvm_ad_rgb")
-VARIANT = "scalar_rgb" if jm.available("scalar_rgb") else "llvm_ad_rgb" if LLVM else None  # probed last: current
+# Dr.Jit with an older libLLVM (Debian's 15) sets llvm_ad_rgb but aborts the whole process in
+# its first kernel, so that variant is used only with the libLLVM 19 the bridge points it at.
+LLVM = (os.environ.get("DRJIT_LIBLLVM_PATH", jm.LIBLLVM19) == jm.LIBLLVM19 and os.path.exists(jm.LIBLLVM19)
+        and jm.available("llvm_ad_rgb"))
+VARIANT = "scalar_rgb" if jm.available("scalar_rgb") else "llvm_ad_rgb" if LLVM else None  # probed last: set
 GLASS_VARIANT = "llvm_ad_rgb" if LLVM else VARIANT
-pytestmark = pytest.mark.skipif(VARIANT is None, reason="Mitsuba imports but neither scalar_rgb nor llvm_ad_rgb "
-                                                        "can be set")
-
+pytestmark = pytest.mark.skipif(VARIANT is None, reason="no Mitsuba variant (scalar_rgb, llvm_ad_rgb) can be set")
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -122,13 +124,14 @@ def test_mirror_floor_reflects_a_lit_diffuse_sphere_and_the_background(record_pr
 
     Directly seen pixels agree to float32 precision.  In the reflection, Mitsuba starts the
     reflected ray ``(1 + max|p|) * 8.9e-5`` (here ~2e-4) above the mirror (its
-    ``spawn_ray``), which is as if the mirror were raised by that much: the reflected sphere
-    moves by ~1e-4 and its shading by up to ~3e-4 (checked against a numpy ray cast of one
+    ``spawn_ray``), which reflects like a mirror raised by about half that: the reflected
+    sphere moves by ~1e-4 and its shading by up to ~3e-4 (checked against a numpy ray cast of one
     pixel during development: ours matched it to 1e-15, Mitsuba's reflected ray origin had
-    y = 1.9e-4).  Hence 1e-3 there.
+    y = 1.9e-4).  Hence 1e-3 there, and the test checks the explanation.
     """
     doc = {"camera": {"eye": [0, 1.4, 4], "look_at": [0, 0.3, 0], "up": [0, 1, 0], "fov": 40,
                       "width": 64, "height": 48},
+           "render": {"epsilon": 5e-4},  # ~ the default, fixed: the raised copy below reuses the program
            "background": [0.2, 0.3, 0.5],
            "materials": {"mirror": {"rho_r": [0.9, 0.85, 0.8]}, "red": {"rho": [0.7, 0.2, 0.1]}},
            "shapes": [{"type": "quad", "corner": [-2, 0, 2], "edge1": [4, 0, 0], "edge2": [0, 0, -4],
@@ -140,13 +143,20 @@ def test_mirror_floor_reflects_a_lit_diffuse_sphere_and_the_background(record_pr
     direct = mitsuba(doc, max_depth=0)
     reflected = np.abs(b - direct).max(-1) > 0  # pixels that see something in the mirror
     sphere_in_mirror = reflected & (b[..., 0] > b[..., 2] + 0.01)  # reddish: the lit sphere, not the sky
+    # the explanation: Mitsuba's reflected rays start ~2e-4 above the mirror, which reflects
+    # like a mirror raised by half that; raising ours by 1e-4 removes most of the difference
+    raised = dict(doc, shapes=[dict(doc["shapes"][0], corner=[-2, 1e-4, 2])] + doc["shapes"][1:])
+    c = ours(raised, max_depth=1)
     s = stats(a, b)
     s["reflected_pixels"], s["sphere_in_mirror_pixels"] = int(reflected.sum()), int(sphere_in_mirror.sum())
     s["max_direct"] = stats(a, b, ~reflected)["max"]
+    s["max_sphere_in_mirror"] = stats(a, b, sphere_in_mirror)["max"]
+    s["max_sphere_in_mirror_raised"] = stats(c, b, sphere_in_mirror)["max"]
     report(record_property, "mirror_floor", s)
     assert reflected.sum() > 1000 and sphere_in_mirror.sum() > 50
     assert s["max_direct"] < 1e-4
     assert s["max"] < 1e-3 and s["rms"] < 1e-4
+    assert s["max_sphere_in_mirror_raised"] < 1e-4 < s["max_sphere_in_mirror"]
 
 
 def test_three_mirror_spheres_interreflect_to_depth_three(record_property):
@@ -218,8 +228,9 @@ def test_glass_sphere_with_exact_fresnel(record_property):
     Latin hypercube, which is never worse than N/(N-1) times independent sampling).  Its
     jitter-free strata choose each lobe with a probability rounded to a multiple of 1/N, a
     bias below ``0.5 / N * background`` per decision, which changes sign across the sphere
-    as F varies.  The image RMS also stays under 1.5x the ``0.074 / sqrt(N)`` seen for this
-    kind of scene.
+    as F varies (at the centre, F = 0.04 and 0.04 N = 23.04 strata: 6e-5).  The image RMS
+    stays under 1.5x the ``0.074 / sqrt(N)`` seen for glass scenes like this one, and the
+    mean error over the glass within 4 standard errors of that figure.
     """
     n_spp = 576  # 24 x 24; ours: 32x24 px x 576 samples, exact
     bg = np.array([0.9, 0.8, 0.6])
@@ -260,6 +271,8 @@ def test_glass_sphere_with_exact_fresnel(record_property):
     assert glass.sum() > 200 and (q > 0.2).sum() > 20 and (q < 0.1).sum() > 20  # bright rim, dark centre
     assert s["max_clear"] < 1e-4  # background and black quads: exact
     assert s["rms"] < 1.5 * 0.074 / math.sqrt(n_spp)
+    rms_glass_pred = 0.074 / math.sqrt(n_spp) * math.sqrt(glass.size / glass.sum())  # the image RMS is all glass
+    assert abs(s["mean_err"]) < 4 * rms_glass_pred / math.sqrt(glass.sum())
     assert abs(mean_z) < 4 and all(abs(v) < 4 for v in bin_z)  # no bias, overall or by radius
     assert s["mean_z2"] < 1.2 and s["max_abs_z"] < 6  # no pixel far outside its noise
 
@@ -271,8 +284,11 @@ def test_triangle_meshes_flat_and_smooth(tmp_path, record_property):
     """Two icospheres (320 faces) read from a PLY file, one flat and one smooth (trimesh's
     vertex normals on both sides), rotated, scaled and moved, on a floor, under a point and a
     directional light; direct integrator, centre sampler.  Mitsuba gets the transformed
-    triangles (and for the smooth one their vertex normals) as a PLY file from the bridge."""
-    trimesh = pytest.importorskip("trimesh")
+    triangles (and for the smooth one their vertex normals) as a PLY file from the bridge.
+    Tolerances as for the diffuse scene (shadow edges on the floor, and the terminator of the
+    smooth mesh, where the shading normal faces the light but the face does not, may differ
+    with the ray offsets)."""
+    import trimesh
     trimesh.creation.icosphere(subdivisions=2).export(tmp_path / "ico.ply")
     smooth = {"type": "mesh", "file": "ico.ply", "material": "b", "smooth": True,
               "transform": {"scale": 0.6, "rotate": [0, 1, 1, -40], "translate": [0.75, 0.6, 0.2]}}

@@ -49,8 +49,9 @@ class Surface(NamedTuple):
     material: Int[Array, " N"]
 
 
-def closest_hit(geom: Geometry, o, d, tmin) -> Hit:
-    """Nearest surface with ``t > tmin`` along each ray; ``kind == MISS`` where there is none."""
+def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
+    """Nearest surface with ``t > tmin`` along each ray; ``kind == MISS`` where there is none.
+    ``accel``: how patches are searched (``_patch.resolve``)."""
     o, d = jax.lax.stop_gradient((o, d))
     geom = jax.lax.stop_gradient(geom)
     n = o.shape[0]
@@ -68,15 +69,22 @@ def closest_hit(geom: Geometry, o, d, tmin) -> Hit:
         better = tp < t
         t, kind, index = jnp.where(better, tp, t), jnp.where(better, PLANE, kind), jnp.where(better, i, index)
     if geom.patches is not None:
-        tt, i = _patch.search(geom.patches, o, d, tmin)
+        tt, i = _patch.search(geom.patches, o, d, tmin, accel)
         better = tt < t
         t, kind, index = jnp.where(better, tt, t), jnp.where(better, PATCH, kind), jnp.where(better, i, index)
     return Hit(kind, index.astype(jnp.int32), far & (kind == SPHERE), t)
 
 
-def occluded(geom: Geometry, o, d, tmin, tmax) -> Bool[Array, " N"]:
+def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Array, " N"]:
     """Whether any surface meets the open segment ``(tmin, tmax)`` of each ray."""
-    return closest_hit(geom, o, d, tmin).t < tmax
+    if geom.patches is None or _patch.resolve(geom.patches, accel) == "brute":
+        return closest_hit(geom, o, d, tmin).t < tmax
+    o, d = jax.lax.stop_gradient((o, d))
+    geom = jax.lax.stop_gradient(geom)
+    blocked = _patch.occluded(geom.patches, o, d, tmin, tmax, accel)  # any hit: stops at the first blocker
+    if geom.spheres is not None or geom.planes is not None:
+        blocked = blocked | (closest_hit(Geometry(geom.spheres, geom.planes, None), o, d, tmin).t < tmax)
+    return blocked
 
 
 def _probe(x, n):

@@ -1,25 +1,27 @@
-"""A bounding volume hierarchy over patches: built once on the host (numpy), walked inside the
-compiled render (JAX).
+"""A bounding volume hierarchy over patches: built once on the host (numpy) when the scene
+loads, walked inside the compiled render (JAX).
 
-**Build.** Binned SAH (pbrt-v4's ``BVHAggregate::buildRecursive``, 12 bins per axis, split cost
-``area(L) n(L) + area(R) n(R)``), done breadth first: every node of a level is split at once
-with array operations over all of that level's patches, so a level costs a few passes over the
-patches and there is no per-patch (or per-node) Python loop. A node with at most ``leaf_size``
-patches becomes a leaf (the traversal tests a leaf's ``leaf_size`` slots in one step, so a
-fuller leaf costs nothing more); a node whose centroids cannot be separated by the bins is split
-at its middle. The two children of a node are stored next to each other, the patches are
-reordered so every leaf holds a contiguous range, and each box is padded outward by a few float
-ulps (relative to its size and position) so that rounding in the slab test or in a float32
-copy of the scene never loses a hit Moller-Trumbore would find.
+**Build.** Binned SAH (pbrt-v4's ``BVHAggregate::buildRecursive``: 12 centroid bins per axis,
+split cost ``area(L) n(L) + area(R) n(R)``), done breadth first: all nodes of a level are split
+at once with array operations over that level's patches, so a level costs a few passes over
+the patches and there is no per-patch or per-node Python loop. Nodes are split down to single
+patches; a node whose centroids the bins cannot separate is split at its middle. Boxes are
+padded outward by ``PAD`` relative to their size and position, so neither the slab test's
+rounding nor a float32 copy of the scene loses a hit that Moller-Trumbore finds.
 
-**Query.** One ray at a time (vmapped): ``lax.while_loop`` with a fixed-size stack of deferred
-nodes (the stack needs at most the tree's depth). The current node is an inner node whose box
-the ray meets, or a leaf. For an inner node both children's boxes are slab-tested against the
-open interval ``(tmin, t_best)``; the nearer child (by entry distance) is visited next and the
-farther is pushed with its entry distance; a popped node whose entry distance is already beyond
-``t_best`` is dropped. A leaf tests its patches with the same Moller-Trumbore as the brute-force
-search, and among equal ``t`` the lower patch index wins, as in the brute force, so both give
-the same answer. The any-hit query stops at the first hit in ``(tmin, tmax)``.
+**Layout** (Aila and Laine's): one row per inner node holds both children, so one gather
+fetches everything a traversal step needs. A child is an inner node (its box) or a single
+patch (``v0, e1, e2`` and a quad flag, stored inline: the patch is tested where a box would be).
+
+**Query.** Rays are traversed side by side in ``W`` lanes with ``lax.while_loop``; a lane whose
+ray is done writes its answer and takes the next waiting ray, so the long traversals of a few
+rays (grazing ones) do not keep the whole batch waiting. Each lane has a fixed-size stack (the
+tree's depth bounds it). A step visits one inner node: its patch children are intersected
+(Moller-Trumbore, the same test as the brute-force search; among equal ``t`` the lower patch
+index wins, as there), its box children are slab-tested against ``(tmin, t_best)``; of two
+boxes hit the nearer (by entry distance) is visited next and the other pushed with its entry
+distance, and a popped node whose entry is already beyond ``t_best`` is dropped. The any-hit
+query (shadow rays) stops a ray at its first hit in ``(tmin, tmax)``.
 """
 
 from __future__ import annotations
@@ -33,29 +35,29 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-LEAF_SIZE = 4
 BINS = 12
-PAD = 2.0 ** -18  # relative box padding: ~32 float32 ulps
+PAD = 2.0 ** -18  # relative box padding, ~32 float32 ulps
+ROW = 12  # floats per child in a node row: box (lo, hi) or patch (v0, e1, e2, quad flag)
+STACK = 64  # the deepest tree built (levels): the traversal stack's size
+LANES_CPU = 2048  # rays in flight per traversal on CPU (measured best: 1024-2048); elsewhere all
 
 
 class BVH(eqx.Module):
-    """Flat arrays of a binary BVH in the layout the traversal reads (Aila and Laine's: an inner
-    node holds its two children's boxes, so one gather fetches both).
+    """Flat arrays of a binary BVH with single-patch leaves, in the layout the traversal reads.
 
-    ``child[n, k] >= 0`` is an inner node; ``-1 - j`` is leaf ``j``, whose patches fill the
-    slots ``j * leaf_size .. (j + 1) * leaf_size - 1`` of ``tri`` (``v0, e1, e2`` per row,
-    plus a quad flag column where the scene has quads; unused slots are all-zero patches,
-    which are degenerate and never hit) and ``prim`` (the patch index, -1 for unused slots).
+    Row ``n`` of ``node`` is inner node ``n`` (the root is 0): for ``k = 0, 1`` the columns
+    ``12 k .. 12 k + 11`` describe child ``k``: when ``child[n, k] >= 0`` it is that inner node
+    and the columns start with its box ``lo, hi``; when ``child[n, k] = -1 - p`` it is patch
+    ``p`` and the columns hold its ``v0, e1, e2`` and a quad flag (1.0 for a quad). A patch
+    child of zeros is degenerate and never hit (it pads a one-patch tree). The tree has at
+    most ``STACK`` levels, so the shapes depend on the patch count alone (scenes with the same
+    shapes stack for ``render_batch``).
     """
 
-    box: Float[Array, "I 12"]  # child 0 lo, child 0 hi, child 1 lo, child 1 hi
+    node: Float[Array, "I 24"]
     child: Int[Array, "I 2"]
-    tri: Float[Array, "S C"]
-    prim: Int[Array, " S"]
     root_box: Float[Array, "6"]
-    root: int = eqx.field(static=True)  # 0 (an inner node) or -1 (the whole BVH is one leaf)
-    depth: int = eqx.field(static=True)  # the longest root-to-leaf path, in nodes
-    leaf_size: int = eqx.field(static=True)
+    quads: bool = eqx.field(static=True)  # whether any patch is a quad
 
     @property
     def inner(self) -> int:
@@ -67,7 +69,7 @@ class BVH(eqx.Module):
 
 
 class _Progress:
-    """A tqdm bar on stderr that appears only once the work has taken more than ``after`` seconds."""
+    """A tqdm bar on stderr, shown only once the work has taken more than ``after`` seconds."""
 
     def __init__(self, total: int, desc: str, after: float = 1.0):
         self.total, self.desc, self.after = total, desc, after
@@ -102,10 +104,11 @@ def _area(lo, hi):
     return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
 
 
-def _split_level(start, count, order, plo, phi, cen, bins):
+def _split_level(start, count, order, plo, phi, cen, bins, median=False):
     """For the nodes ``[start, start + count)`` of one level (each with more than a leaf's worth of
     patches): reorder ``order`` in place so each node's left child comes first; return the left
-    counts."""
+    counts. ``median``: split each node in half along its longest centroid axis instead (keeps
+    the depth logarithmic)."""
     m = len(count)
     pos, seg, offs = _segments(start, count)
     tri = order[pos]
@@ -113,6 +116,12 @@ def _split_level(start, count, order, plo, phi, cen, bins):
     cmin = np.minimum.reduceat(c, offs, axis=0)
     cmax = np.maximum.reduceat(c, offs, axis=0)
     ext = cmax - cmin
+    if median:
+        axis = np.argmax(ext, axis=1)
+        srt = np.lexsort((c[np.arange(len(pos)), axis[seg]], seg))
+        half = count // 2
+        order[pos] = tri[srt]
+        return half
     scale = np.divide(bins * (1 - 1e-9), ext, out=np.zeros_like(ext), where=ext > 0)
     b = np.clip(((c - cmin[seg]) * scale[seg]).astype(np.int64), 0, bins - 1)  # (P, 3)
     best_cost = np.full(m, np.inf)
@@ -156,19 +165,13 @@ def _split_level(start, count, order, plo, phi, cen, bins):
     return n_left
 
 
-def build(v0, v1, v2, leaf_size: int = LEAF_SIZE, bins: int = BINS, progress: bool = True):
-    """Build over the patches whose bounding boxes are ``min/max(v0, v1, v2)`` (all ``(T, 3)``;
-    a quad passes its fourth corner folded into the boxes by the caller).
+def build_boxes(plo, phi, leaf_size: int = 1, bins: int = BINS, progress: bool = True):
+    """Binary BVH over boxes ``[plo, phi]`` (``(T, 3)`` each), leaves of at most ``leaf_size``.
 
-    Returns ``(order, lo, hi, first, count, depth)``: patch ``order[k]`` goes to slot ``k``.
+    Returns ``(order, lo, hi, first, count, depth)`` over the nodes (root 0, children of an inner
+    node ``first[n], first[n] + 1``, a leaf holds ``order[first[n] : first[n] + count[n]]``,
+    ``count == 0`` for inner nodes; ``lo, hi`` padded) and the number of levels.
     """
-    plo = np.minimum(np.minimum(v0, v1), v2)
-    phi = np.maximum(np.maximum(v0, v1), v2)
-    return build_boxes(plo, phi, leaf_size, bins, progress)
-
-
-def build_boxes(plo, phi, leaf_size: int = LEAF_SIZE, bins: int = BINS, progress: bool = True):
-    """:func:`build` from per-patch boxes ``(T, 3)`` each."""
     plo = np.asarray(plo, np.float64)
     phi = np.asarray(phi, np.float64)
     t = len(plo)
@@ -180,13 +183,15 @@ def build_boxes(plo, phi, leaf_size: int = LEAF_SIZE, bins: int = BINS, progress
     start, count = np.zeros(1, np.int64), np.array([t], np.int64)
     next_id, depth = 1, 0
     bar = _Progress(t, "building BVH") if progress else None
+    # SAH down to this level, then halving: at most STACK levels in all
+    sah_levels = STACK - 1 - int(np.ceil(np.log2(t)))
     while len(count):
         depth += 1
         split = count > leaf_size
         first = np.where(split, 0, start)
         if split.any():
             s, c = start[split], count[split]
-            n_left = _split_level(s, c, order, plo, phi, cen, bins)
+            n_left = _split_level(s, c, order, plo, phi, cen, bins, median=depth > sah_levels)
             k = np.arange(len(s))
             first[split] = next_id + 2 * k
             next_id += 2 * len(s)
@@ -232,8 +237,8 @@ def _node_bounds(first, count, order, plo, phi, level_sizes):
 
 
 
-def from_patches(v0, e1, e2, quad, leaf_size: int = LEAF_SIZE, bins: int = BINS, progress: bool = True) -> BVH:
-    """The BVH (numpy arrays) of patches ``v0 + u e1 + v e2`` (quads where ``quad``)."""
+def from_patches(v0, e1, e2, quad, bins: int = BINS, progress: bool = True) -> BVH:
+    """The BVH (numpy arrays) of patches ``v0 + u e1 + v e2`` (``(T, 3)`` each; quads where ``quad``)."""
     v0, e1, e2 = (np.asarray(a, np.float64) for a in (v0, e1, e2))
     quad = np.asarray(quad, bool)
     a, b, c = v0, v0 + e1, v0 + e2
@@ -243,37 +248,26 @@ def from_patches(v0, e1, e2, quad, leaf_size: int = LEAF_SIZE, bins: int = BINS,
         q = v0 + e1 + e2
         plo = np.where(quad[:, None], np.minimum(plo, q), plo)
         phi = np.where(quad[:, None], np.maximum(phi, q), phi)
-    order, lo, hi, first, count, depth = build_boxes(plo, phi, leaf_size, bins, progress)
-    return _flatten(order, lo, hi, first, count, depth, leaf_size, v0, e1, e2, quad)
-
-
-def _flatten(order, lo, hi, first, count, depth, leaf_size, v0, e1, e2, quad) -> BVH:
+    order, lo, hi, first, count, depth = build_boxes(plo, phi, 1, bins, progress)
+    patch = np.concatenate([v0, e1, e2, quad[:, None].astype(np.float64), np.zeros((len(v0), 2))], 1)
     leaf = count > 0
-    inner_id = np.cumsum(~leaf) - 1
-    leaf_id = np.cumsum(leaf) - 1
-    ref = np.where(leaf, -1 - leaf_id, inner_id).astype(np.int32)
     inner = np.flatnonzero(~leaf)
-    c = first[inner]
-    child = np.stack([ref[c], ref[c + 1]], 1)
-    box = np.concatenate([lo[c], hi[c], lo[c + 1], hi[c + 1]], 1)
-    if len(inner) == 0:  # one leaf: a dummy inner row keeps the gathers valid
-        child = np.zeros((1, 2), np.int32)
-        box = np.zeros((1, 12))
-    # leaf slots, each leaf's patches in ascending index order (ties then break like the brute force)
-    leaves = np.flatnonzero(leaf)
-    pos, seg, offs = _segments(first[leaves], count[leaves])
-    tri = order[pos]
-    srt = np.lexsort((tri, seg))
-    tri, seg = tri[srt], seg[srt]
-    slot = seg * leaf_size + (np.arange(len(pos)) - offs[seg])
-    nslot = len(leaves) * leaf_size
-    prim = np.full(nslot, -1, np.int32)
-    prim[slot] = tri
-    cols = [v0, e1, e2] + ([quad[:, None].astype(np.float64)] if quad.any() else [])
-    rows = np.zeros((nslot, 3 * 3 + (1 if quad.any() else 0)))
-    rows[slot] = np.concatenate(cols, 1)[tri]
-    root_box = np.concatenate([lo[0], hi[0]])
-    return BVH(box, child, rows, prim, root_box, int(ref[0]), int(depth), int(leaf_size))
+    inner_id = np.cumsum(~leaf) - 1
+    if len(inner) == 0:  # one patch: a root whose second child is a degenerate (all-zero) patch
+        p = order[0]
+        node = np.concatenate([patch[p], np.zeros(ROW)])[None]
+        return BVH(node, np.array([[-1 - p, -1]], np.int32), np.concatenate([lo[0], hi[0]]), bool(quad.any()))
+    node = np.zeros((len(inner), 2 * ROW))
+    child = np.zeros((len(inner), 2), np.int64)
+    for k in range(2):
+        c = first[inner] + k
+        is_leaf = leaf[c]
+        p = order[np.where(is_leaf, first[c], 0)]
+        child[:, k] = np.where(is_leaf, -1 - p, inner_id[c])
+        box = np.concatenate([lo[c], hi[c], np.zeros((len(c), ROW - 6))], 1)
+        node[:, ROW * k:ROW * (k + 1)] = np.where(is_leaf[:, None], patch[p], box)
+    assert depth <= STACK, depth
+    return BVH(node, child.astype(np.int32), np.concatenate([lo[0], hi[0]]), bool(quad.any()))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,27 +275,24 @@ def _flatten(order, lo, hi, first, count, depth, leaf_size, v0, e1, e2, quad) ->
 
 
 def _slab(lo, hi, o, inv, t0, t1):
-    """Entry distance and whether the box ``[lo, hi]`` meets the rays' intervals ``[t0, t1]``
-    (conservatively: a few ulps wide). Components are separate arrays (x, y, z)."""
-    tn, tf = t0, t1
-    ent = None
+    """Entry distance and whether the box ``[lo, hi]`` meets each ray's ``[t0, t1]``
+    (conservatively: a few ulps wide). Vectors are tuples of component arrays."""
+    ent, tf = None, t1
     for k in range(3):
         a = (lo[k] - o[k]) * inv[k]
         b = (hi[k] - o[k]) * inv[k]
-        near, farr = jnp.minimum(a, b), jnp.maximum(a, b)
-        ent = near if ent is None else jnp.maximum(ent, near)
-        tf = jnp.minimum(tf, farr)
+        ent = jnp.minimum(a, b) if ent is None else jnp.maximum(ent, jnp.minimum(a, b))
+        tf = jnp.minimum(tf, jnp.maximum(a, b))
     eps = 4 * jnp.finfo(ent.dtype).eps
     ent = ent - eps * jnp.abs(ent)
-    ext = None
-    return ent, jnp.maximum(ent, tn) <= tf + eps * jnp.abs(tf)
+    return ent, jnp.maximum(ent, t0) <= tf + eps * jnp.abs(tf)
 
 
-def _barrier(x, it):
-    """Materialize ``x``: without it XLA fuses the box and patch tests into each of their several
-    consumers and computes them several times per step. (XLA:CPU drops optimization barriers
-    before fusion; a conditional's operands and results are always materialized.)"""
-    return jax.lax.cond(it >= 0, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), x)
+def _materialize(x, token):
+    """``x``, computed once. XLA otherwise fuses the box and patch tests into each of their several
+    consumers and repeats them (XLA:CPU drops optimization barriers before fusion, but always
+    materializes a conditional's operands and results; ``token >= 0`` always holds)."""
+    return jax.lax.cond(token >= 0, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), x)
 
 
 def _inverse(d):
@@ -311,116 +302,73 @@ def _inverse(d):
 
 
 def lanes_for(n: int) -> int:
-    """How many rays are traversed side by side: rays that finish hand their lane to the next
-    waiting ray, so a few long traversals do not keep the whole batch waiting."""
-    return int(min(n, max(LANES_MIN, n // LANES_DIV)))
-
-
-LANES_MIN, LANES_DIV = 1024, 16
+    """Rays traversed side by side for a batch of ``n``."""
+    return n if jax.default_backend() != "cpu" else min(n, LANES_CPU)
 
 
 def query(bvh: BVH, hit_fn, o, d, tmin, tmax, any_hit: bool = False, lanes: int | None = None):
-    """Walk the BVH for rays ``o + t d`` (``(N, 3)`` each) looking for patches with
-    ``tmin < t < tmax`` (``tmin``, ``tmax`` scalars or ``(N,)``).
+    """Walk the BVH for rays ``o + t d`` (``(N, 3)`` each) for patches with ``tmin < t < tmax``
+    (``tmin``, ``tmax``: scalars or ``(N,)``).
 
-    ``hit_fn(cols, o, d, tmin)`` gets a leaf's slots as ``C`` column arrays ``(W, L)`` (the
-    rays as component tuples of ``(W, 1)`` arrays) and returns ``t`` ``(W, L)``, ``inf``
-    where the slot's patch is not hit beyond ``tmin``. Returns ``(t, patch, steps)``: the
-    nearest hit (``tmax``, -1 where none), or with ``any_hit`` a hit that blocks the segment,
-    found with less work; ``steps`` is the number of traversal steps of each ray.
-
-    ``W = lanes`` rays are in flight at once; a lane whose ray is done takes the next one.
+    ``hit_fn(cols, o, d, tmin)`` intersects patches given as 10 column arrays (``v0, e1, e2``
+    components and the quad flag, each ``(W,)``) with the rays (component tuples): ``t``
+    where hit beyond ``tmin``, ``inf`` elsewhere. Returns ``(t, patch, steps)``: the nearest hit
+    (``tmax`` and -1 where none) or, with ``any_hit``, some hit in the segment (the search
+    stops there); ``steps`` counts each ray's traversal steps.
     """
     n = o.shape[0]
     dtype = o.dtype
-    L = bvh.leaf_size
-    s = bvh.depth + 1
+    s = STACK
     w = lanes_for(n) if lanes is None else int(min(lanes, n))
     lane = jnp.arange(w)
     tmin = jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,))
     tmax = jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,))
-    inv = _inverse(d)
-    rays = jnp.concatenate([o, d, inv, tmin[:, None], tmax[:, None]], 1)  # (N, 11): one gather per refill
+    rays = jnp.concatenate([o, d, _inverse(d), tmin[:, None], tmax[:, None]], 1)  # one gather per refill
     rb = bvh.root_box
-    rlo, rhi = tuple(rb[k] for k in range(3)), tuple(rb[3 + k] for k in range(3))
+    rlo, rhi = (rb[0], rb[1], rb[2]), (rb[3], rb[4], rb[5])
 
     def start(rid):
-        """Lane state for rays ``rid`` (clipped; the caller masks lanes without a ray)."""
         r = rays[jnp.minimum(rid, n - 1)]
-        oc, ic = tuple(r[:, k] for k in range(3)), tuple(r[:, 6 + k] for k in range(3))
-        ent, hit = _slab(rlo, rhi, oc, ic, r[:, 9], r[:, 10])
-        return r, jnp.full(rid.shape, bvh.root, jnp.int32), ent, hit
+        ent, hit = _slab(rlo, rhi, (r[:, 0], r[:, 1], r[:, 2]), (r[:, 6], r[:, 7], r[:, 8]), r[:, 9], r[:, 10])
+        return r, ent, hit
 
-    r, node, ent, hit = start(lane)
-    init = dict(rid=lane.astype(jnp.int32), r=r, node=node, ent=ent, live=hit, sp=jnp.zeros((w,), jnp.int32),
-                stack=jnp.zeros((w, s), jnp.int32), dstack=jnp.zeros((w, s), dtype), t=r[:, 10],
-                i=jnp.full((w,), -1, jnp.int32), steps=jnp.zeros((w,), jnp.int32), next=jnp.int32(w),
+    r, ent, hit = start(lane)
+    init = dict(rid=lane.astype(jnp.int32), r=r, node=jnp.zeros((w,), jnp.int32), ent=ent, live=hit,
+                sp=jnp.zeros((w,), jnp.int32), stack=jnp.zeros((w, s), jnp.int32), dstack=jnp.zeros((w, s), dtype),
+                t=r[:, 10], i=jnp.full((w,), -1, jnp.int32), steps=jnp.zeros((w,), jnp.int32), next=jnp.int32(w),
                 out_t=tmax, out_i=jnp.full((n,), -1, jnp.int32), out_s=jnp.zeros((n,), jnp.int32))
 
-    def cond(st):
-        return jnp.any(st["live"]) | (st["next"] < n)
-
-    def body(st):
-        st = _step(st)
-        # lanes whose ray is done: write it out and take the next ray
-        done = ~st["live"] & (st["rid"] < n)
-        idx = jnp.where(done, st["rid"], n)
-        out_t = st["out_t"].at[idx].set(st["t"], mode="drop", unique_indices=True)
-        out_i = st["out_i"].at[idx].set(st["i"], mode="drop", unique_indices=True)
-        out_s = st["out_s"].at[idx].set(st["steps"], mode="drop", unique_indices=True)
-        free = ~st["live"]
-        k = jnp.cumsum(free) - 1
-        rid = jnp.where(free, st["next"] + k, st["rid"]).astype(jnp.int32)
-        nxt = st["next"] + jnp.sum(free).astype(jnp.int32)
-        r, node, ent, hit = start(rid)
-        new = free & (rid < n)
-        sel = lambda a, b: jnp.where(new.reshape(new.shape + (1,) * (a.ndim - 1)), a, b)
-        rid = jnp.where(free & ~new, n, rid)
-        return dict(rid=rid, r=sel(r, st["r"]), node=sel(node, st["node"]), ent=sel(ent, st["ent"]),
-                    live=jnp.where(free, new & hit, st["live"]), sp=jnp.where(free, 0, st["sp"]),
-                    stack=st["stack"], dstack=st["dstack"], t=sel(r[:, 10], st["t"]), i=jnp.where(free, -1, st["i"]),
-                    steps=jnp.where(free, 0, st["steps"]), next=jnp.minimum(nxt, n),
-                    out_t=out_t, out_i=out_i, out_s=out_s)
-
-    def _step(st):
-        node, ent, sp, stack, dstack, t, i, live = (st[k] for k in ("node", "ent", "sp", "stack", "dstack", "t", "i", "live"))
-        r = st["r"]
-        oc, ic = tuple(r[:, k] for k in range(3)), tuple(r[:, 6 + k] for k in range(3))
-        o1 = tuple(r[:, k:k + 1] for k in range(3))
-        d1 = tuple(r[:, 3 + k:4 + k] for k in range(3))
+    def step(st):
+        node, sp, stack, dstack, t, i, live, r = (st[k] for k in ("node", "sp", "stack", "dstack", "t", "i", "live", "r"))
+        oc, dc, ic = ((r[:, j], r[:, j + 1], r[:, j + 2]) for j in (0, 3, 6))
         tlo = r[:, 9]
-        it = st["next"]
-        proc = live & (ent <= t)  # a node popped after a nearer hit was found is skipped
-        is_leaf = node < 0
-        # leaf: test its slots
-        leaf = jnp.where(is_leaf, -1 - node, 0)
-        rows_ = bvh.tri[leaf[:, None] * L + jnp.arange(L, dtype=jnp.int32)]
-        tt = hit_fn(tuple(rows_[..., k] for k in range(rows_.shape[-1])), o1, d1, tlo[:, None])
-        bt, bk = tt[:, 0], jnp.zeros((w,), jnp.int32)
-        for k in range(1, L):
-            take = tt[:, k] < bt
-            bt, bk = jnp.where(take, tt[:, k], bt), jnp.where(take, k, bk)
-        bt, bk = _barrier((bt, bk), it)
-        bp = bvh.prim[leaf * L + bk]
-        better = proc & is_leaf & ((bt < t) | ((bt == t) & (bp < i)))
+        proc = live & (st["ent"] <= t)  # a node popped after a nearer hit was found is dropped
+        row = bvh.node[node]
+        ch = bvh.child[node]
+        cols = [tuple(row[:, ROW * k + j] for j in range(10)) for k in range(2)]
+        # patch children
+        tt = [jnp.where(ch[:, k] < 0, hit_fn(cols[k], oc, dc, tlo), jnp.inf) for k in range(2)]
+        pid = [-1 - ch[:, k] for k in range(2)]
+        take1 = (tt[1] < tt[0]) | ((tt[1] == tt[0]) & (pid[1] < pid[0]))
+        bt = jnp.where(take1, tt[1], tt[0])
+        bp = jnp.where(take1, pid[1], pid[0])
+        better = proc & (bt < jnp.inf) & ((bt < t) | ((bt == t) & (bp < i)))
         t = jnp.where(better, bt, t)
         i = jnp.where(better, bp, i)
-        # inner: test both children
-        inner = jnp.where(is_leaf, 0, node)
-        bx = bvh.box[inner]
-        ch = bvh.child[inner]
-        ok = proc & ~is_leaf
-        e0, h0 = _slab(tuple(bx[:, k] for k in range(3)), tuple(bx[:, 3 + k] for k in range(3)), oc, ic, tlo, t)
-        e1, h1 = _slab(tuple(bx[:, 6 + k] for k in range(3)), tuple(bx[:, 9 + k] for k in range(3)), oc, ic, tlo, t)
-        h0, h1 = h0 & ok, h1 & ok
-        e0, h0, e1, h1 = _barrier((e0, h0, e1, h1), it)
+        # box children
+        e, h = [], []
+        for k in range(2):
+            ek, hk = _slab(cols[k][0:3], cols[k][3:6], oc, ic, tlo, t)
+            e.append(ek)
+            h.append(hk & proc & (ch[:, k] >= 0))
+        t, i, better, e0, h0, e1, h1 = _materialize((t, i, better, e[0], h[0], e[1], h[1]), st["next"])
         both = h0 & h1
         pick0 = jnp.where(both, e0 <= e1, h0)
         go = jnp.where(pick0, ch[:, 0], ch[:, 1])
         go_e = jnp.where(pick0, e0, e1)
         far = jnp.where(pick0, ch[:, 1], ch[:, 0])
         e_far = jnp.where(pick0, e1, e0)
-        slot = jnp.where(both, sp, s - 1)  # the last slot is never read: a dummy write when not pushing
+        slot = jnp.where(both, sp, s - 1)  # slot s-1 is never read: a harmless write when not pushing
         stack = stack.at[lane, slot].set(far, unique_indices=True)
         dstack = dstack.at[lane, slot].set(e_far, unique_indices=True)
         sp = sp + both
@@ -430,10 +378,29 @@ def query(bvh: BVH, hit_fn, o, d, tmin, tmax, any_hit: bool = False, lanes: int 
         ent = jnp.where(descend, go_e, dstack[lane, top])
         steps = st["steps"] + live
         live = live & (descend | (sp > 0))
-        sp = jnp.where(descend, sp, top)
         if any_hit:
             live = live & ~better
+        sp = jnp.where(descend, sp, top)
         return dict(st, node=node, ent=ent, sp=sp, stack=stack, dstack=dstack, t=t, i=i, live=live, steps=steps)
 
-    st = jax.lax.while_loop(cond, body, init)
+    def refill(st):
+        """Lanes whose ray is done write its answer and take the next waiting ray."""
+        free = ~st["live"]
+        idx = jnp.where(free & (st["rid"] < n), st["rid"], n)
+        out = {k: st[k].at[idx].set(st[v], mode="drop", unique_indices=True)
+               for k, v in (("out_t", "t"), ("out_i", "i"), ("out_s", "steps"))}
+        rid = jnp.where(free, st["next"] + jnp.cumsum(free) - 1, st["rid"]).astype(jnp.int32)
+        r, ent, hit = start(rid)
+        new = free & (rid < n)
+        sel = lambda a, b: jnp.where(new.reshape(new.shape + (1,) * (a.ndim - 1)), a, b)
+        return dict(st, **out, rid=jnp.where(free & ~new, n, rid), r=sel(r, st["r"]),
+                    node=jnp.where(free, 0, st["node"]), ent=sel(ent, st["ent"]), live=jnp.where(free, new & hit, st["live"]),
+                    sp=jnp.where(free, 0, st["sp"]), t=sel(r[:, 10], st["t"]), i=jnp.where(free, -1, st["i"]),
+                    steps=jnp.where(free, 0, st["steps"]),
+                    next=jnp.minimum(st["next"] + jnp.sum(free).astype(jnp.int32), n))
+
+    def cond(st):
+        return jnp.any(st["live"]) | (st["next"] < n) | jnp.any(st["rid"] < n)
+
+    st = jax.lax.while_loop(cond, lambda st: refill(step(st)), init)
     return st["out_t"], st["out_i"], st["out_s"]

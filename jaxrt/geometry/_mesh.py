@@ -70,7 +70,7 @@ def _read_file(path: str, field: str, r: Reader):
         mesh = trimesh.load(path, force="mesh")
     except Exception as e:  # trimesh raises many types for bad files
         raise r.fail(f"{field}.file", f"cannot load mesh {path}: {type(e).__name__}: {e}") from None
-    if not isinstance(mesh, trimesh.Trimesh):
+    if not isinstance(mesh, trimesh.Trimesh):  # defensive: force="mesh" returns a Trimesh in trimesh 4
         raise r.fail(f"{field}.file", f"{path} holds no triangle mesh")
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), path
 
@@ -95,7 +95,7 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
     label = f"{field}.file" if where else f"{field}.faces"
     if len(f) == 0 or len(v) == 0:
         raise r.fail(label, f"empty mesh{' in ' + where if where else ''}: no faces")
-    if not np.all(np.isfinite(v)):
+    if not np.all(np.isfinite(v)):  # defensive: Reader.array checks inline arrays, trimesh drops such vertices
         raise r.fail(f"{field}.file" if where else f"{field}.vertices", "non-finite vertex coordinates")
     if f.min() < 0 or f.max() >= len(v):
         bad = int(np.argwhere((f < 0) | (f >= len(v)))[0, 0])

@@ -1,12 +1,21 @@
 """Flat patches ``v0 + u e1 + v e2``: triangles (``u, v >= 0, u + v <= 1``) and quads
 (``0 <= u, v <= 1``). Analytic triangles, quads and mesh triangles share this code.
 
-Intersection is Moller-Trumbore. A degenerate (zero-area) patch has a zero determinant for
-every ray and is never hit. Shading normals interpolate per-vertex normals with the
-barycentrics (flat patches store their face normal at all three vertices).
+Intersection is Moller-Trumbore. A degenerate (zero-area) patch is never hit, nor is a patch
+by a ray that runs along its plane (:func:`_crosses`). Shading normals interpolate per-vertex
+normals with the barycentrics (flat patches store their face normal at all three vertices).
+
+The search for the nearest patch has three routes (``accel``): ``"brute"`` tests every patch
+(a scan over blocks of 64), ``"bvh"`` walks the BVH built when the scene loads
+(:mod:`._bvh`, JAX only), ``"embree"`` asks Embree on the host (:mod:`._embree`, CPU, needs
+``embreex``). ``"auto"`` picks brute force for a few patches and otherwise Embree where it
+is available on CPU, else the BVH (see :func:`resolve`). All give the same hits up to
+rounding; the hit itself is always rebuilt here, differentiably, from the chosen patch.
 """
 
 from __future__ import annotations
+
+from typing import Optional
 
 import equinox as eqx
 import jax
@@ -15,8 +24,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._math import cross, dot, normalize, safe_div
+from . import _bvh, _embree
 
 BLOCK = 64  # patches tested per step of the brute-force scan
+ACCEL = ("auto", "bvh", "embree", "brute")
+BRUTE_MAX = 64  # "auto" searches this many patches or fewer by brute force (benchmarks/bench_bvh.py)
 
 
 class Patches(eqx.Module):
@@ -26,10 +38,40 @@ class Patches(eqx.Module):
     normals: Float[Array, "T 3 3"]  # shading normal at v0, v0+e1, v0+e2
     quad: Bool[Array, " T"]
     material: Int[Array, " T"]
+    bvh: Optional[_bvh.BVH] = None  # built by accelerate(); its patches must match v0, e1, e2, quad
+    key: Optional[Int[Array, "4"]] = None  # digest naming the Embree scene of these patches
 
     @property
     def count(self) -> int:
         return int(np.shape(self.material)[0])
+
+
+def accelerate(patches: Patches, progress: bool = True) -> Patches:
+    """``patches`` (numpy arrays, on the host) with their BVH and Embree key: done once per scene.
+    A patch changed afterwards needs a new call (the structures describe the old patches)."""
+    bvh = _bvh.from_patches(patches.v0, patches.e1, patches.e2, patches.quad, progress=progress)
+    key = _embree.digest(patches.v0, patches.e1, patches.e2, patches.quad)
+    return eqx.tree_at(lambda p: (p.bvh, p.key), patches, (bvh, key), is_leaf=lambda x: x is None)
+
+
+def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
+    """The search route for ``accel``: ``"auto"`` is brute force up to ``BRUTE_MAX`` patches, then
+    Embree on CPU where ``embreex`` imports, else the BVH. A forced route that these patches
+    cannot take (no BVH or key: patches made without :func:`accelerate`; Embree not installed)
+    raises ``ValueError``."""
+    if accel not in ACCEL:
+        raise ValueError(f"accel must be one of {ACCEL}, got {accel!r}")
+    if patches is None or accel == "brute":
+        return "brute"
+    if accel == "auto":
+        if patches.count <= BRUTE_MAX or patches.bvh is None:
+            return "brute"
+        return "embree" if jax.default_backend() == "cpu" and _embree.available() else "bvh"
+    if patches.bvh is None:
+        raise ValueError(f"accel={accel!r} needs patches built by jaxrt.geometry._patch.accelerate (a loaded scene)")
+    if accel == "embree" and not _embree.available():
+        raise ValueError("accel='embree' needs the embreex package (pip install embreex)")
+    return accel
 
 
 def _mt(v0, e1, e2, o, d):
@@ -45,6 +87,18 @@ def _mt(v0, e1, e2, o, d):
     return t, u, v, det
 
 
+def _crosses(det, e1e1, e2e2):
+    """Whether Moller-Trumbore's ``det = e1 . (d x e2)`` (unit ``d``; ``e1e1 = |e1|^2``,
+    ``e2e2 = |e2|^2``) stands above its rounding noise: ``|det| > 64 eps |e1| |e2|``.
+
+    Below it the ray runs along the patch's plane, or the patch has no area (a repeated vertex
+    ``b == c`` makes ``e1 == e2``, whose ``det`` is rounding noise, not exactly 0), and the
+    ``t, u, v`` it gives are noise too: no hit.
+    """
+    tol = 64 * jnp.finfo(jnp.result_type(det)).eps
+    return det * det > (tol * tol) * (e1e1 * e2e2)
+
+
 def _inside(u, v, quad):
     tri = (u >= 0) & (v >= 0) & (u + v <= 1)
     qd = (u >= 0) & (v >= 0) & (u <= 1) & (v <= 1)
@@ -53,13 +107,13 @@ def _inside(u, v, quad):
 
 def _search_block(v0, e1, e2, quad, o, d, tmin):
     t, u, v, det = _mt(v0[None], e1[None], e2[None], o[:, None], d[:, None])
-    hit = (det != 0) & _inside(u, v, quad[None]) & (t > tmin)
+    hit = _crosses(det, dot(e1, e1)[None], dot(e2, e2)[None]) & _inside(u, v, quad[None]) & (t > tmin)
     t = jnp.where(hit, t, jnp.inf)
     idx = jnp.argmin(t, axis=1)
     return jnp.take_along_axis(t, idx[:, None], axis=1)[:, 0], idx
 
 
-def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin: float):
+def _brute(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin: float):
     """Brute force nearest hit ``(t, index)`` with ``t > tmin``; ``t = inf`` for a miss."""
     n = patches.count
     if n <= BLOCK:
@@ -84,6 +138,61 @@ def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     init = (jnp.full(o.shape[:1], jnp.inf, o.dtype), jnp.zeros(o.shape[:1], jnp.int32))
     (tb, ib), _ = jax.lax.scan(step, init, xs)
     return tb, ib
+
+
+def _hit_columns(quads: bool):
+    """Moller-Trumbore on component arrays (the BVH's patch columns), as in :func:`_mt`:
+    ``t`` where the patch is hit beyond ``tmin``, ``inf`` elsewhere."""
+
+    def hit(c, o, d, tmin):
+        (vx, vy, vz), (ax, ay, az), (bx, by, bz), q = c[0:3], c[3:6], c[6:9], c[9]
+        (ox, oy, oz), (dx, dy, dz) = o, d
+        px, py, pz = dy * bz - dz * by, dz * bx - dx * bz, dx * by - dy * bx  # d x e2
+        det = ax * px + ay * py + az * pz
+        inv = safe_div(1.0, det)
+        tx, ty, tz = ox - vx, oy - vy, oz - vz
+        u = (tx * px + ty * py + tz * pz) * inv
+        qx, qy, qz = ty * az - tz * ay, tz * ax - tx * az, tx * ay - ty * ax  # tvec x e1
+        v = (dx * qx + dy * qy + dz * qz) * inv
+        t = (bx * qx + by * qy + bz * qz) * inv
+        inside = _inside(u, v, q > 0.5) if quads else (u >= 0) & (v >= 0) & (u + v <= 1)
+        crosses = _crosses(det, ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz)
+        return jnp.where(crosses & inside & (t > tmin), t, jnp.inf)
+
+    return hit
+
+
+def _embree_t(patches: Patches, idx, o, d, tmin):
+    """``t`` of the patches Embree chose, recomputed here (``inf`` for none)."""
+    j = jnp.maximum(idx, 0)
+    t, _, _, det = _mt(patches.v0[j], patches.e1[j], patches.e2[j], o, d)
+    return jnp.where((idx >= 0) & (det != 0) & (t > tmin), t, jnp.inf)
+
+
+def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin, accel: str = "brute"):
+    """Nearest hit ``(t, index)`` with ``t > tmin``; ``t = inf`` for a miss. Not differentiable
+    (the caller stops gradients). ``accel`` is a route of :func:`resolve`."""
+    accel = resolve(patches, accel)
+    if accel == "bvh":
+        t, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, jnp.inf)
+        return t, jnp.maximum(i, 0)
+    if accel == "embree":
+        p = patches
+        idx = _embree.closest(p.key, p.v0, p.e1, p.e2, p.quad, o, d, tmin)
+        return _embree_t(p, idx, o, d, tmin), jnp.maximum(idx, 0)
+    return _brute(patches, o, d, tmin)
+
+
+def occluded(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin, tmax, accel: str = "brute"):
+    """Whether a patch meets the open segment ``(tmin, tmax)`` of each ray (any hit will do)."""
+    accel = resolve(patches, accel)
+    if accel == "bvh":
+        _, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, tmax, any_hit=True)
+        return i >= 0
+    if accel == "embree":
+        p = patches
+        return _embree.occluded(p.key, p.v0, p.e1, p.e2, p.quad, o, d, tmin, tmax)
+    return _brute(patches, o, d, tmin)[0] < tmax
 
 
 def rebuild(patches: Patches, idx: Int[Array, " N"], o, d):

@@ -28,8 +28,7 @@ def _t(point, normal, o, d):
 def search(planes: Planes, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin: float):
     t, denom = _t(planes.point[None], planes.normal[None], o[:, None], d[:, None])
     t = jnp.where((denom != 0) & (t > tmin), t, jnp.inf)
-    idx = jnp.argmin(t, axis=1)
-    return jnp.take_along_axis(t, idx[:, None], axis=1)[:, 0], idx
+    return jnp.min(t, axis=1), jnp.argmin(t, axis=1)
 
 
 def rebuild(planes: Planes, idx: Int[Array, " N"], o, d):

@@ -42,9 +42,8 @@ def search(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     far = ok & ~near & (t1 > tmin)
     t = jnp.where(near, t0, jnp.where(far, t1, jnp.inf))
     idx = jnp.argmin(t, axis=1)
-    tbest = jnp.take_along_axis(t, idx[:, None], axis=1)[:, 0]
-    farbest = jnp.take_along_axis(far, idx[:, None], axis=1)[:, 0]
-    return tbest, idx, farbest
+    chosen = jnp.arange(t.shape[1])[None, :] == idx[:, None]  # one-hot: no gather to compile
+    return jnp.min(t, axis=1), idx, jnp.any(far & chosen, axis=1)
 
 
 def rebuild(spheres: Spheres, idx: Int[Array, " N"], far: Bool[Array, " N"], o, d):

@@ -1,0 +1,65 @@
+"""Run in its own process with XLA_FLAGS=--xla_force_host_platform_device_count=4 (set before jax
+is imported): sharded, tiled and batched renders, gradients and a jacobian equal the
+single-device results to rounding. Prints one line per check; exits non-zero on failure."""
+
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxrt
+
+jax.config.update("jax_enable_x64", True)
+assert jax.device_count() == 4, f"expected 4 forced host devices, got {jax.device_count()}"
+
+root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+doc = json.load(open(os.path.join(root, "jaxrt", "scenes", "default.json")))
+doc["camera"].update(width=20, height=15)  # 15 rows: not a multiple of 4 devices, nor of the tile
+scene = jaxrt.scene_from_dict(doc)
+mesh = jax.make_mesh((4,), ("rows",))
+failures = []
+
+
+def check(name, got, want, tol=1e-10):
+    got, want = np.asarray(got), np.asarray(want)
+    err = float(np.max(np.abs(got - want))) if got.shape == want.shape else np.inf
+    ok = got.shape == want.shape and err <= tol * max(1.0, float(np.max(np.abs(want))))
+    print(f"{'ok  ' if ok else 'FAIL'} {name}: max abs difference {err:.3g}")
+    if not ok:
+        failures.append(name)
+
+
+for branching in ("wavefront", "sample", "tree"):
+    kw = dict(spp=4, sampler="random", max_depth=3, branching=branching, seed=3)
+    ref = jaxrt.render(scene, **kw)
+    check(f"sharded render ({branching})", jaxrt.render(scene, mesh=mesh, **kw), ref)
+    check(f"tiled render ({branching}, tile 4)", jaxrt.render(scene, tile=4, **kw), ref)
+
+loss = lambda p, **kw: jnp.sum(jaxrt.render(scene, p, spp=1, **kw) ** 2)
+p0 = {"glass.eta": jnp.asarray(1.45), "plastic.rho": jnp.asarray([0.5, 0.2, 0.1]), "plastic.p": jnp.asarray(30.0)}
+g_ref = jax.grad(loss)(p0)
+for name, kw in (("sharded", dict(mesh=mesh)), ("tiled", dict(tile=4))):
+    g = jax.grad(lambda p: loss(p, **kw))(p0)
+    for k in p0:
+        check(f"{name} grad {k}", g[k], g_ref[k], 1e-9)
+    j = jax.jacfwd(lambda p: loss(p, **kw))(p0)
+    check(f"{name} jacfwd glass.eta", j["glass.eta"], g_ref["glass.eta"], 1e-9)
+
+views = []
+for x in (0.0, 0.4, 0.8):
+    d = json.loads(json.dumps(doc))
+    d["camera"]["eye"] = [x, 1, 4]
+    views.append(jaxrt.scene_from_dict(d))
+ref = np.stack([np.asarray(jaxrt.render(v, spp=1)) for v in views])
+check("batched views", jaxrt.render_batch(views, spp=1), ref)
+check("batched views sharded (3 views on 4 devices)", jaxrt.render_batch(views, spp=1, mesh=mesh), ref)
+etas = jnp.asarray([1.2, 1.5, 1.8, 2.1, 2.4])
+check("batched params", jaxrt.render_batch(scene, {"glass.eta": etas}, spp=1),
+      np.stack([np.asarray(jaxrt.render(scene, {"glass.eta": e}, spp=1)) for e in etas]))
+mv = lambda e, **kw: jnp.sum(jaxrt.render_batch(views, {"glass.eta": e}, spp=1, **kw) ** 2)
+check("multi-view grad, views sharded", jax.grad(lambda e: mv(e, mesh=mesh))(1.5), jax.grad(mv)(1.5), 1e-9)
+
+sys.exit(1 if failures else 0)
