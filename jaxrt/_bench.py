@@ -51,7 +51,7 @@ def reference(scene, *, spp: int = 256, max_depth: int = 10) -> np.ndarray:
         return np.asarray(render(scene, spp=spp, sampler=sampler, max_depth=max_depth, capacity=4.0), np.float64)
 
 
-SWEEPS = ("spp", "depth", "precision", "fresnel", "branching")
+SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization")
 
 
 def sweep(scene, *, sweeps=SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=3, spps=(1, 4, 16, 64),
@@ -63,11 +63,11 @@ def sweep(scene, *, sweeps=SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=
     depth0 = scene.settings.max_depth if base_depth is None else base_depth
     rows: list[Row] = []
 
-    def run(knob, setting, x64=False, **kw):
+    def run(knob, setting, x64=False, params=None, **kw):
         kw.setdefault("spp", spp0)
         kw.setdefault("max_depth", depth0)
         with jax.enable_x64(x64):
-            img, c, t = _time(lambda: render(scene, **kw), repeats)
+            img, c, t = _time(lambda: render(scene, params, **kw), repeats)
         err = img - ref
         row = Row(knob, setting, c, t * 1e3, float(np.sqrt(np.mean(err**2))), float(np.abs(err).max()))
         rows.append(row)
@@ -95,6 +95,13 @@ def sweep(scene, *, sweeps=SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=
         for cap in (2.0, 1.0, 0.5):
             run("branching", f"wavefront capacity {cap:g}", branching="wavefront", capacity=cap, max_depth=min(depth0, 5))
         run("branching", "sample", branching="sample", max_depth=min(depth0, 5))
+    if "specialization" in sweeps:
+        # the program the scene needs against the general one (every term kept, as when every
+        # parameter is being differentiated): what "a scene pays only for what it uses" saves
+        from ._render import parameters
+
+        run("program", "specialized (scene's terms)")
+        run("program", "general (every term)", params=parameters(scene))
     return rows
 
 

@@ -31,8 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
     b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
     b.add_argument("--out", default="bench_out", help="folder for bench.md, bench.csv and pareto.png")
-    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching",
-                   help="comma-separated knobs: spp, depth, precision, fresnel, branching")
+    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization",
+                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization")
     b.add_argument("--size", help="override the camera size, WIDTHxHEIGHT (e.g. 160x120)")
     b.add_argument("--spps", default="1,4,16,64", help="samples per pixel to sweep")
     b.add_argument("--depths", default="0-8", help="max_depth range to sweep, LO-HI")

@@ -187,11 +187,11 @@ def test_search_under_jvp_jacfwd_and_vmap():
     for accel in ROUTES + ["brute"]:
         if accel != "bvh":  # the BVH is a plain while loop; the gradient test covers it under AD
             f = lambda s: _patch.search(p, jax.lax.stop_gradient(o * s), d, 0.0, accel)[0]
-            t, dt = jax.jvp(f, (1.0,), (1.0,))
-            np.testing.assert_array_equal(t, f(1.0))
+            t, dt = jax.jit(lambda s: jax.jvp(f, (s,), (1.0,)))(1.0)
+            np.testing.assert_array_equal(t, jax.jit(f)(1.0))
             assert not np.asarray(dt).any()
-            assert not np.asarray(jax.jacfwd(f)(1.0)).any()
-        tv, iv = jax.vmap(lambda o: _patch.search(p, o, d, 0.0, accel))(jnp.stack([o, o + 0.01 * d]))
+            assert not np.asarray(jax.jit(jax.jacfwd(f))(1.0)).any()
+        tv, iv = jax.jit(jax.vmap(lambda o: _patch.search(p, o, d, 0.0, accel)))(jnp.stack([o, o + 0.01 * d]))
         np.testing.assert_array_equal(np.asarray(iv[0]), want)
         np.testing.assert_allclose(np.asarray(tv[1]), np.asarray(tv[0]) - 0.01, rtol=1e-9)
 

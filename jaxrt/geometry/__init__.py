@@ -141,4 +141,4 @@ def surface(geom: Geometry, hit: Hit, o, d) -> Surface:
 
 
 __all__ = ["Geometry", "Spheres", "Planes", "Patches", "Hit", "Surface", "closest_hit", "occluded", "surface",
-           "MISS", "SPHERE", "PLANE", "PATCH", "dot"]
+           "MISS", "SPHERE", "PLANE", "PATCH"]
