@@ -11,6 +11,7 @@ from ._render import render_batch as render_batch
 from ._scene import Scene as Scene
 from ._scene import load_scene as load_scene
 from ._scene import scene_from_dict as scene_from_dict
+from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 

@@ -16,7 +16,7 @@ from jaxtyping import Array, Float
 from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
-from .geometry._patch import resolve as resolve_accel
+from .geometry._patch import resolve_and_prepare as resolve_accel
 
 DEFAULT_CAPACITY = 2.0  # wavefront rays per level per camera ray: level 1 is always exact
 _PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>[0-2])\])?$")

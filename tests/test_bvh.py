@@ -90,7 +90,7 @@ def assert_same_hits(p, o, d, tmin, accel, strict=True):
 
 @pytest.mark.parametrize("accel", ROUTES)
 def test_closest_hits_equal_brute_force_on_a_triangle_soup(accel):
-    p, degenerate = soup()
+    p, degenerate = soup()  # the host patches stay alive: the Embree route finds them by their key
     dp = device(p)
     o, d = rays(3000, 1)
     for tmin in (0.0, 0.05):
@@ -100,7 +100,8 @@ def test_closest_hits_equal_brute_force_on_a_triangle_soup(accel):
 
 @pytest.mark.parametrize("accel", ROUTES)
 def test_closest_hits_equal_brute_force_on_a_closed_mesh(accel):
-    p = device(mesh_patches(trimesh.creation.icosphere(subdivisions=3)))
+    host = mesh_patches(trimesh.creation.icosphere(subdivisions=3))
+    p = device(host)
     o, d = rays(3000, 2, origin_box=2.5, toward=np.zeros(3))  # from outside and inside the sphere
     assert_same_hits(p, o, d, 0.0, accel, strict=accel == "bvh")
     # secondary rays: from points on the surface, ignoring hits nearer than epsilon
@@ -114,8 +115,8 @@ def test_closest_hits_equal_brute_force_on_a_closed_mesh(accel):
 
 @pytest.mark.parametrize("accel", ROUTES)
 def test_shadow_queries_agree_with_closest_hits(accel):
-    p, _ = soup(seed=4)
-    p = device(p)
+    host, _ = soup(seed=4)
+    p = device(host)
     o, d = rays(3000, 5)
     tmax = jnp.asarray(np.random.default_rng(6).uniform(0.0, 3.0, 3000))
     tb, _ = _search(p, o, d, 0.02, "brute")
@@ -181,7 +182,8 @@ def test_build_invariants():
 def test_search_under_jvp_jacfwd_and_vmap():
     """The search is not differentiable but passes through the AD transforms (its inputs carry no
     tangent; Embree's host callback included) and through vmap (render_batch), on every route."""
-    p = device(mesh_patches(trimesh.creation.icosphere(subdivisions=1)))
+    host = mesh_patches(trimesh.creation.icosphere(subdivisions=1))
+    p = device(host)
     o, d = rays(64, 7, origin_box=2.5, toward=np.zeros(3))
     want = np.asarray(_patch.search(p, o, d, 0.0, "brute")[1])
     for accel in ROUTES + ["brute"]:
@@ -209,6 +211,9 @@ def test_auto_route_and_forced_routes():
         _patch.resolve(bare, "bvh")
     with pytest.raises(ValueError, match="accel must be one of"):
         jaxrt.render(small, accel="kd-tree")
+    if EMBREE:
+        with pytest.raises(RuntimeError, match="freed"):
+            _embree.first(jnp.zeros(4, jnp.int32), jnp.zeros((1, 3)), jnp.ones((1, 3)), 0.0, jnp.inf).block_until_ready()
 
 
 # ------------------------------------------------------------------------------------------------

@@ -178,3 +178,174 @@ def test_directional_light():
         inc = _lights.directional(direction, irradiance, x)
         return inc.l, inc.li
     check_grads(f, (_unit(-1, 2, 1), _a(1.0, 0.95, 0.9), X), order=1, modes=("fwd", "rev"))
+
+
+# ------------------------------------------------------------------------------------------------
+# Whole renders, for every kind of parameter.
+# ------------------------------------------------------------------------------------------------
+
+# A glass half-space (z < 0) seen from above, with a tilted diffuse + Phong wall inside it, lit by
+# a point light and a directional light that are inside the glass too (so no shadow ray crosses
+# the interface). Every surface is an infinite plane and no shadow falls anywhere, so the image
+# has no edge at all: it is smooth in every parameter, eta included (which bends the camera rays
+# onto other wall points and weighs them by Fresnel). The mirror rays leave to the background.
+SLAB = {
+    "camera": {"eye": [0.3, 0.5, 4], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 50, "width": 12, "height": 8},
+    "background": [0.2, 0.3, 0.4],
+    "ambient": 0.1,
+    "materials": {
+        "glass": {"rho_r": 0.8, "rho_t": 0.9, "eta": 1.5},
+        "wall": {"rho": [0.8, 0.6, 0.4], "rho_s": 0.3, "p": 8},
+    },
+    "shapes": [
+        {"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "glass"},
+        {"type": "plane", "point": [0, 0, -2], "normal": [0, 0.3, 1], "material": "wall"},
+    ],
+    "lights": [
+        {"type": "point", "position": [0.4, 0.3, -1.2], "power": 30},
+        {"type": "directional", "direction": [0.2, 1, -0.1], "irradiance": 2},
+    ],
+}
+
+# one parameter of each kind: path, the entry checked (a channel of a colour), FD step
+KINDS = {
+    "rho": ("wall.rho", 1, 1e-4),
+    "rho_s": ("wall.rho_s", 0, 1e-4),
+    "p": ("wall.p", None, 1e-5),
+    "rho_r": ("glass.rho_r", 2, 1e-4),
+    "rho_t": ("glass.rho_t", 0, 1e-4),
+    "eta": ("glass.eta", None, 1e-6),
+    "light power": ("lights[0].power", 1, 1e-3),
+    "irradiance": ("lights[1].irradiance", 0, 1e-4),
+    "ambient": ("ambient", 2, 1e-4),
+    "background": ("background", 1, 1e-4),
+}
+# each of these enters a depth-1 render affinely (no product of two of them on any path)
+AFFINE = ("rho", "rho_s", "rho_t", "rho_r", "light power", "irradiance", "ambient", "background")
+
+
+class FlatRender:
+    """A scene's render as a function of one flat vector of parameters, jit-compiled once."""
+
+    def __init__(self, doc, paths, **render_kw):
+        self.scene = jaxrt.scene_from_dict(doc)
+        every = jaxrt.parameters(self.scene)
+        self.params = {k: every[k] for k in paths}
+        self.theta, self.unravel = ravel_pytree(self.params)
+        scene = self.scene
+        self.image = jax.jit(lambda th: jaxrt.render(scene, self.unravel(th), **render_kw))
+
+    def index(self, path, channel=None):
+        """Position of ``path`` (or one channel of it) in the flat vector."""
+        offset = 0
+        for k in sorted(self.params):  # ravel_pytree's order: sorted dict keys
+            if k == path:
+                return offset + (channel or 0)
+            offset += int(np.size(self.params[k]))
+        raise KeyError(path)
+
+    def of_entry(self, i):
+        """The image as a function of entry ``i`` alone (the others at their scene values); the
+        tangent it feeds the compiled render is dense, so every entry shares one program."""
+        return lambda x: self.image(self.theta.at[i].set(x))
+
+
+@pytest.fixture(scope="module")
+def slab():
+    paths = [path for path, _, _ in KINDS.values()]
+    return FlatRender(SLAB, paths, spp=1, sampler="center", max_depth=1, branching="tree")
+
+
+def test_slab_image_depends_on_every_parameter_kind(slab):
+    img = slab.image(slab.theta)
+    assert img.shape == (8, 12, 3) and bool(jnp.all(jnp.isfinite(img)))
+    _, jac = jax.jvp(slab.image, (slab.theta,), (jnp.ones_like(slab.theta),))
+    for kind, (path, ch, _) in KINDS.items():
+        _, t = jax.jvp(slab.of_entry(slab.index(path, ch)), (slab.theta[slab.index(path, ch)],), (_a(1.0),))
+        assert float(jnp.max(jnp.abs(t))) > 1e-3, f"{kind}: the image does not depend on {path}"
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_render_check_grads_per_parameter_kind(slab, kind):
+    path, ch, eps = KINDS[kind]
+    i = slab.index(path, ch)
+    check_grads(slab.of_entry(i), (slab.theta[i],), order=1, modes=("fwd", "rev"), eps=eps)
+
+
+@pytest.mark.parametrize("kind", AFFINE)
+def test_render_derivative_of_an_affine_parameter_is_the_exact_difference(slab, kind):
+    # F(x) = a + b x, so dF/dx = F(x + 1) - F(x) with no truncation error at all
+    path, ch, _ = KINDS[kind]
+    i = slab.index(path, ch)
+    f, x = slab.of_entry(i), slab.theta[i]
+    _, tangent = jax.jvp(f, (x,), (_a(1.0),))
+    np.testing.assert_allclose(tangent, f(x + 1.0) - f(x), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("eta", [1.0, 1.2, 2.5, 4.0])
+def test_render_check_grads_in_eta_across_its_range(slab, eta):
+    i = slab.index("glass.eta")
+    check_grads(slab.of_entry(i), (_a(eta),), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_render_check_grads_in_every_parameter_at_once(slab):
+    check_grads(slab.image, (slab.theta,), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_jvp_jacfwd_linearize_vjp_and_grad_agree(slab):
+    th = slab.theta
+    w = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, (8, 12, 3)))
+    loss = lambda th: jnp.sum(w * slab.image(th))
+    g = jax.grad(loss)(th)
+    jf = jax.jacfwd(loss)(th)
+    np.testing.assert_allclose(jf, g, rtol=1e-12, atol=1e-12)
+    # the image's full Jacobian, forward mode, against one reverse-mode pullback
+    jac = jax.jacfwd(slab.image)(th)  # (8, 12, 3, n)
+    _, pullback = jax.vjp(slab.image, th)
+    np.testing.assert_allclose(jnp.einsum("hwc,hwcn->n", w, jac), pullback(w)[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pullback(w)[0], g, rtol=1e-12, atol=1e-12)
+    # directional derivatives: jvp and linearize against the gradient and the Jacobian
+    _, lin = jax.linearize(slab.image, th)
+    for k, t in enumerate(np.random.default_rng(1).normal(size=(3, th.size))):
+        t = jnp.asarray(t)
+        _, jt = jax.jvp(slab.image, (th,), (t,))
+        np.testing.assert_allclose(jt, jac @ t, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(lin(t), jt, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jnp.sum(w * jt), jnp.dot(g, t), rtol=1e-11, atol=1e-12)
+
+
+def test_partial_params_and_single_channels_differentiate_like_the_full_set(slab):
+    # naming one channel (``wall.rho[1]``) gives the same derivative as that entry of the full set
+    scene = slab.scene
+    f = lambda x: jaxrt.render(scene, {**slab.params, "wall.rho[1]": x}, spp=1, max_depth=1, branching="tree")
+    i = slab.index("wall.rho", 1)
+    _, t_channel = jax.jvp(f, (slab.theta[i],), (_a(1.0),))
+    _, t_flat = jax.jvp(slab.of_entry(i), (slab.theta[i],), (_a(1.0),))
+    np.testing.assert_allclose(t_channel, t_flat, rtol=1e-13, atol=1e-14)
+
+
+# A glass sphere (two refractions, entering and leaving) in front of a lit diffuse wall, seen so
+# closely that every pixel looks through the sphere: each camera ray refracts in, out, and hits
+# the infinite wall, so the image is smooth in eta (no silhouette, no shadow, and no total
+# internal reflection inside a sphere). max_depth 2 is camera -> sphere -> sphere -> wall.
+SPHERE = {
+    "camera": {"eye": [0, 0, 4], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 14, "width": 12, "height": 8},
+    "background": [0.2, 0.3, 0.4],
+    "materials": {"glass": {"rho_t": 1, "eta": 1.5}, "wall": {"rho": [0.8, 0.6, 0.4]}},
+    "shapes": [
+        {"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "glass"},
+        {"type": "plane", "point": [0, 0, -3], "normal": [0, 0, 1], "material": "wall"},
+    ],
+    "lights": [{"type": "point", "position": [0.4, 0.3, -2.2], "power": 30}],
+}
+
+
+def test_render_check_grads_in_eta_through_a_glass_sphere():
+    scene = jaxrt.scene_from_dict(SPHERE)
+    f = jax.jit(lambda eta: jaxrt.render(scene, {"glass.eta": eta}, spp=1, max_depth=2, branching="tree"))
+    img = f(_a(1.5))
+    assert float(jnp.min(img)) > 0.05  # every pixel sees the lit wall through the sphere
+    _, t = jax.jvp(f, (_a(1.5),), (_a(1.0),))
+    assert float(jnp.max(jnp.abs(t))) > 0.05
+    for eta in (1.0, 1.2, 1.5, 4.0):
+        check_grads(f, (_a(eta),), order=1, modes=("fwd", "rev"), eps=1e-6)

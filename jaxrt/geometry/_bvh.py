@@ -231,7 +231,8 @@ def _node_bounds(first, count, order, plo, phi, level_sizes):
         c = first[ids]
         lo[ids] = np.minimum(lo[c], lo[c + 1])
         hi[ids] = np.maximum(hi[c], hi[c + 1])
-    pad = PAD * (np.maximum(np.abs(lo), np.abs(hi)).max(1, keepdims=True) + (hi - lo).max(1, keepdims=True))
+    with np.errstate(over="ignore"):  # coordinates near the float64 limit: an infinite box, still correct
+        pad = PAD * (np.maximum(np.abs(lo), np.abs(hi)).max(1, keepdims=True) + (hi - lo).max(1, keepdims=True))
     return lo - pad, hi + pad
 
 

@@ -47,11 +47,15 @@ class Patches(eqx.Module):
 
 
 def accelerate(patches: Patches, progress: bool = True) -> Patches:
-    """``patches`` (numpy arrays, on the host) with their BVH and Embree key: done once per scene.
-    A patch changed afterwards needs a new call (the structures describe the old patches)."""
-    bvh = _bvh.from_patches(patches.v0, patches.e1, patches.e2, patches.quad, progress=progress)
-    key = _embree.digest(patches.v0, patches.e1, patches.e2, patches.quad)
-    return eqx.tree_at(lambda p: (p.bvh, p.key), patches, (bvh, key), is_leaf=lambda x: x is None)
+    """``patches`` with their BVH and Embree key: done on the host, once per scene, when it loads
+    (the arrays become numpy arrays; the Embree search finds them through the key while they
+    live). A patch changed afterwards needs a new call: the structures describe the old ones."""
+    v0, e1, e2, normals, quad, material = (np.asarray(a) for a in (patches.v0, patches.e1, patches.e2,
+                                                                   patches.normals, patches.quad, patches.material))
+    bvh = _bvh.from_patches(v0, e1, e2, quad, progress=progress)
+    key = _embree.digest(v0, e1, e2, quad)
+    _embree.register(key, v0, e1, e2, quad)
+    return Patches(v0, e1, e2, normals, quad, material, bvh, key)
 
 
 def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
@@ -66,12 +70,21 @@ def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
     if accel == "auto":
         if patches.count <= BRUTE_MAX or patches.bvh is None:
             return "brute"
-        return "embree" if jax.default_backend() == "cpu" and _embree.available() else "bvh"
-    if patches.bvh is None:
+        return "embree" if jax.default_backend() == "cpu" and patches.key is not None and _embree.available() else "bvh"
+    if patches.bvh is None or patches.key is None:
         raise ValueError(f"accel={accel!r} needs patches built by jaxrt.geometry._patch.accelerate (a loaded scene)")
     if accel == "embree" and not _embree.available():
         raise ValueError("accel='embree' needs the embreex package (pip install embreex)")
     return accel
+
+
+def resolve_and_prepare(patches: Optional[Patches], accel: str = "auto") -> str:
+    """:func:`resolve`, and on the host (concrete patches) build the Embree scene if that is the
+    route, so it exists before the compiled render asks for it."""
+    route = resolve(patches, accel)
+    if route == "embree" and isinstance(patches.key, np.ndarray):
+        _embree.prepare(patches.key)
+    return route
 
 
 def _mt(v0, e1, e2, o, d):
@@ -177,9 +190,8 @@ def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
         t, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, jnp.inf)
         return t, jnp.maximum(i, 0)
     if accel == "embree":
-        p = patches
-        idx = _embree.closest(p.key, p.v0, p.e1, p.e2, p.quad, o, d, tmin)
-        return _embree_t(p, idx, o, d, tmin), jnp.maximum(idx, 0)
+        idx = _embree.first(patches.key, o, d, tmin, jnp.inf)
+        return _embree_t(patches, idx, o, d, tmin), jnp.maximum(idx, 0)
     return _brute(patches, o, d, tmin)
 
 
@@ -190,8 +202,7 @@ def occluded(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], t
         _, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, tmax, any_hit=True)
         return i >= 0
     if accel == "embree":
-        p = patches
-        return _embree.occluded(p.key, p.v0, p.e1, p.e2, p.quad, o, d, tmin, tmax)
+        return _embree.first(patches.key, o, d, tmin, tmax) >= 0
     return _brute(patches, o, d, tmin)[0] < tmax
 
 
