@@ -18,8 +18,14 @@ def reflect(v, n):
 
 
 def refract_cos2_sq(cos1, ratio):
-    """``1 - ratio^2 (1 - cos1^2)`` with ``ratio = eta1/eta2``: below 0 means total internal reflection."""
-    return 1.0 - ratio * ratio * (1.0 - cos1 * cos1)
+    """``1 - ratio^2 (1 - cos1^2)`` with ``ratio = eta1/eta2``: below 0 means total internal reflection.
+
+    Evaluated as ``(1 - ratio)(1 + ratio) + (ratio cos1)^2``, which has no cancellation where the
+    indices match: at ``ratio = 1`` it is exactly ``cos1^2`` (the plain form rounds
+    ``1 - (1 - cos1^2)`` to 0 for ``cos1`` below ~3e-4 in float32, so ``eta = 1`` reflected
+    everything at grazing incidence).
+    """
+    return (1.0 - ratio) * (1.0 + ratio) + jnp.square(ratio * cos1)
 
 
 def refract(v, n, ratio):
@@ -34,13 +40,23 @@ def refract(v, n, ratio):
     return jnp.where(tir[..., None], 0.0, t), tir
 
 
+def _grazing_floor(x):
+    """The smallest cosine the Fresnel quotients see: ``tiny^(1/4)`` (1.1e-77 in float64, 1.8e-10
+    in float32). Below it the quotients' denominators (``~ eta cos``) and their squares, which the
+    derivatives divide by, would underflow, and ``0 * inf`` would be NaN (in the total internal
+    reflection branch that ``where`` discards too). F moves by less than its rounding there."""
+    return jnp.finfo(jnp.result_type(x)).tiny ** 0.25
+
+
 def fresnel_exact(cos1, eta1, eta2):
     """Unpolarized dielectric reflectance ``F = (rho_par^2 + rho_perp^2) / 2``.
 
-    ``cos1 = clamp(n.v, 0, 1)``; total internal reflection gives ``F = 1``. At grazing
-    incidence (both cosines 0) the limit ``F = 1`` is returned.
+    ``cos1 = clamp(n.v, 0, 1)``; total internal reflection gives ``F = 1``. Toward grazing
+    incidence F tends to 1 (where ``eta1 != eta2``; with equal indices there is no interface
+    and F is 0 at every angle); ``cos1`` is floored at :func:`_grazing_floor`, so this limit and
+    every derivative stay finite.
     """
-    cos1 = jnp.clip(cos1, 0.0, 1.0)
+    cos1 = jnp.clip(cos1, _grazing_floor(cos1), 1.0)
     ratio = eta1 / eta2
     k = refract_cos2_sq(cos1, ratio)
     tir = k < 0

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _edge
 from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
@@ -181,7 +182,8 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
            max_depth: Optional[int] = None, sampler: Optional[str] = None, seed: Optional[int] = None,
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,
            tile: Optional[int] = None, mesh=None, progress: Optional[bool] = None,
-           accel: Optional[str] = None, return_info: bool = False) -> Float[Array, "H W 3"]:
+           accel: Optional[str] = None, return_info: bool = False, edge_grad=None,
+           edge_step: Optional[float] = None) -> Float[Array, "H W 3"]:
     """Render ``scene`` as a ``(height, width, 3)`` linear RGB image.
 
     ``params`` (possibly partial, paths as in :func:`parameters`, single channels as
@@ -207,6 +209,11 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     rounding.
 
     Differentiable in ``params`` with ``jax.grad``, ``jax.jvp``, ``jax.jacfwd`` and friends.
+    ``edge_grad`` chooses the derivative of parameters that move edges (see :mod:`jaxrt._edge`):
+    ``None``/``"ad"`` (default) differentiates the point samples (exact for the smooth part, blind
+    to edges crossing pixels); ``"fd"`` differentiates every material's ``eta`` as the central
+    difference of the antialiased image (common samples, step ``edge_step``, default from the
+    pixel footprint), the other parameters by AD; or a collection of paths to difference.
     """
     dtype = jnp.result_type(float)
     plan = make_plan(scene, tuple(params or ()), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
@@ -215,13 +222,20 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     seed = jnp.asarray(scene.settings.seed if seed is None else seed, jnp.uint32)
     dev = _on_device(scene, dtype)
     h = scene.camera.height
-    if mesh is not None and mesh.devices.size > 1:
-        rows = -(-h // mesh.devices.size)
-        image, dropped = _sharded(dev, merged, seed, plan, mesh, rows)
-    elif tile is not None and int(tile) < h:
-        image, dropped = _tiled(dev, merged, seed, plan, int(tile), progress)
+
+    def core(merged):
+        if mesh is not None and mesh.devices.size > 1:
+            return _sharded(dev, merged, seed, plan, mesh, -(-h // mesh.devices.size))
+        if tile is not None and int(tile) < h:
+            return _tiled(dev, merged, seed, plan, int(tile), progress)
+        return _render_rows(dev, merged, seed, plan, 0, h)
+
+    paths = _edge.edge_paths(scene, edge_grad)
+    if paths:
+        step = _edge.auto_step(scene, plan) if edge_step is None else float(edge_step)
+        image, dropped = _edge.differentiate_pixels(core, merged, paths, step)
     else:
-        image, dropped = _render_rows(dev, merged, seed, plan, 0, h)
+        image, dropped = core(merged)
     return (image, {"dropped_weight": dropped}) if return_info else image
 
 

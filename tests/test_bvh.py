@@ -171,8 +171,8 @@ def test_build_invariants():
     x = 2.0 ** -np.arange(60.0)  # each SAH split peels off one triangle: median splits take over
     a = np.stack([x, np.zeros(60), np.zeros(60)], 1)
     p = patches_of(a, a + [[0, x_, 0] for x_ in x], a + [[0, 0, x_] for x_ in x])
-    order, lo, hi, first, count, depth = _bvh.build_boxes(a, a + x[:, None], progress=False)
-    assert depth <= _bvh.STACK
+    levels = _bvh.build_boxes(a, a + x[:, None], progress=False)[-1]
+    assert len(levels) <= _bvh.STACK
     o = jnp.asarray(np.stack([x + x / 4, x / 4, np.full(60, 1.0)], 1))
     d = jnp.asarray(np.tile([0.0, 0, -1], (60, 1)))
     dp = device(p)

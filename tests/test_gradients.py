@@ -259,7 +259,6 @@ def slab():
 def test_slab_image_depends_on_every_parameter_kind(slab):
     img = slab.image(slab.theta)
     assert img.shape == (8, 12, 3) and bool(jnp.all(jnp.isfinite(img)))
-    _, jac = jax.jvp(slab.image, (slab.theta,), (jnp.ones_like(slab.theta),))
     for kind, (path, ch, _) in KINDS.items():
         _, t = jax.jvp(slab.of_entry(slab.index(path, ch)), (slab.theta[slab.index(path, ch)],), (_a(1.0),))
         assert float(jnp.max(jnp.abs(t))) > 1e-3, f"{kind}: the image does not depend on {path}"

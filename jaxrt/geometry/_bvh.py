@@ -5,7 +5,9 @@ loads, walked inside the compiled render (JAX).
 split cost ``area(L) n(L) + area(R) n(R)``), done breadth first: all nodes of a level are split
 at once with array operations over that level's patches, so a level costs a few passes over
 the patches and there is no per-patch or per-node Python loop. Nodes are split down to single
-patches; a node whose centroids the bins cannot separate is split at its middle. Boxes are
+patches; a node whose centroids the bins cannot separate is split at its middle, and nodes of
+at most ``SMALL`` patches (or below a depth that keeps the tree within ``STACK`` levels) are
+halved along their longest centroid axis. Boxes are
 padded outward by ``PAD`` relative to their size and position, so neither the slab test's
 rounding nor a float32 copy of the scene loses a hit that Moller-Trumbore finds.
 
@@ -36,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 BINS = 12
+SMALL = 4  # nodes of at most this many patches are halved along their longest axis (SAH buys little)
 PAD = 2.0 ** -18  # relative box padding, ~32 float32 ulps
 ROW = 12  # floats per child in a node row: box (lo, hi) or patch (v0, e1, e2, quad flag)
 STACK = 64  # the deepest tree built (levels): the traversal stack's size
@@ -69,21 +72,23 @@ class BVH(eqx.Module):
 
 
 class _Progress:
-    """A tqdm bar on stderr, shown only once the work has taken more than ``after`` seconds."""
+    """A tqdm bar on stderr (levels built, the share of patches already in leaves), shown only
+    once the build has taken more than ``after`` seconds."""
 
     def __init__(self, total: int, desc: str, after: float = 1.0):
         self.total, self.desc, self.after = total, desc, after
-        self.t0, self.done, self.bar = time.perf_counter(), 0, None
+        self.t0, self.levels, self.placed, self.bar = time.perf_counter(), 0, 0, None
 
-    def update(self, n: int):
-        self.done += n
+    def update(self, placed: int):
+        self.levels += 1
+        self.placed += placed
         if self.bar is None and time.perf_counter() - self.t0 > self.after:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, desc=self.desc, unit="patch", file=sys.stderr, leave=False)
-            self.bar.update(self.done)
-        elif self.bar is not None:
-            self.bar.update(n)
+            self.bar = tqdm(desc=self.desc, unit="level", file=sys.stderr, leave=False, initial=self.levels - 1)
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{self.placed / self.total:.0%} of {self.total:,} patches in leaves", refresh=False)
+            self.bar.update(1)
 
     def close(self):
         if self.bar is not None:
@@ -131,8 +136,8 @@ def _split_level(start, count, order, plo, phi, cen, bins, median=False):
     for a in range(3):
         key = seg * bins + b[:, a]
         n = np.bincount(key, minlength=m * bins).reshape(m, bins)
-        lo = np.full((3, m * bins), np.inf)
-        hi = np.full((3, m * bins), -np.inf)
+        lo = np.full((3, m * bins), np.inf, tlo.dtype)
+        hi = np.full((3, m * bins), -np.inf, thi.dtype)
         for k in range(3):
             np.minimum.at(lo[k], key, tlo[:, k])
             np.maximum.at(hi[k], key, thi[:, k])
@@ -168,16 +173,20 @@ def _split_level(start, count, order, plo, phi, cen, bins, median=False):
 def build_boxes(plo, phi, leaf_size: int = 1, bins: int = BINS, progress: bool = True):
     """Binary BVH over boxes ``[plo, phi]`` (``(T, 3)`` each), leaves of at most ``leaf_size``.
 
-    Returns ``(order, lo, hi, first, count, depth)`` over the nodes (root 0, children of an inner
-    node ``first[n], first[n] + 1``, a leaf holds ``order[first[n] : first[n] + count[n]]``,
-    ``count == 0`` for inner nodes; ``lo, hi`` padded) and the number of levels.
+    Returns ``(order, lo, hi, first, count, levels)`` over the nodes in breadth-first order (root
+    0, children of an inner node ``first[n], first[n] + 1``, a leaf holds
+    ``order[first[n] : first[n] + count[n]]``, ``count == 0`` for inner nodes; ``lo, hi``
+    padded) and the number of nodes per level.
     """
     plo = np.asarray(plo, np.float64)
     phi = np.asarray(phi, np.float64)
     t = len(plo)
     if t == 0:
         raise ValueError("a BVH needs at least one patch")
-    cen = 0.5 * (plo + phi)
+    # the split decisions only need float32 (the boxes stored are float64): half the memory traffic.
+    # Coordinates beyond float32 become infinite there: those nodes are halved, which is still correct.
+    with np.errstate(over="ignore"):
+        cen, blo, bhi = (x.astype(np.float32) for x in (0.5 * plo + 0.5 * phi, plo, phi))
     order = np.arange(t, dtype=np.int64)
     firsts, counts, ns = [], [], []
     start, count = np.zeros(1, np.int64), np.array([t], np.int64)
@@ -191,7 +200,12 @@ def build_boxes(plo, phi, leaf_size: int = 1, bins: int = BINS, progress: bool =
         first = np.where(split, 0, start)
         if split.any():
             s, c = start[split], count[split]
-            n_left = _split_level(s, c, order, plo, phi, cen, bins, median=depth > sah_levels)
+            n_left = np.empty(len(s), np.int64)
+            sah = c > SMALL if depth <= sah_levels else np.zeros(len(c), bool)
+            for sel, median in ((sah, False), (~sah, True)):
+                if sel.any():
+                    with np.errstate(invalid="ignore", over="ignore"):
+                        n_left[sel] = _split_level(s[sel], c[sel], order, blo, bhi, cen, bins, median=median)
             k = np.arange(len(s))
             first[split] = next_id + 2 * k
             next_id += 2 * len(s)
@@ -210,7 +224,7 @@ def build_boxes(plo, phi, leaf_size: int = 1, bins: int = BINS, progress: bool =
     first = np.concatenate(firsts)
     count = np.concatenate(counts)
     lo, hi = _node_bounds(first, count, order, plo, phi, ns)
-    return order, lo, hi, first.astype(np.int32), count.astype(np.int32), depth
+    return order, lo, hi, first.astype(np.int32), count.astype(np.int32), np.array(ns)
 
 
 def _node_bounds(first, count, order, plo, phi, level_sizes):
@@ -238,6 +252,27 @@ def _node_bounds(first, count, order, plo, phi, level_sizes):
 
 
 
+def _preorder(first, leaf, levels):
+    """Depth-first (pre-order, first child first) index of each inner node among the inner nodes."""
+    n = len(first)
+    ends = np.cumsum(levels)
+    spans = list(zip(ends - levels, ends))
+    size = (~leaf).astype(np.int64)  # inner nodes in each subtree
+    for a, b in reversed(spans):
+        ids = np.arange(a, b)
+        ids = ids[~leaf[ids]]
+        c = first[ids]
+        size[ids] = 1 + size[c] + size[c + 1]
+    pre = np.zeros(n, np.int64)
+    for a, b in spans:
+        ids = np.arange(a, b)
+        ids = ids[~leaf[ids]]
+        c = first[ids]
+        pre[c] = pre[ids] + 1
+        pre[c + 1] = pre[ids] + 1 + size[c]
+    return pre
+
+
 def from_patches(v0, e1, e2, quad, bins: int = BINS, progress: bool = True) -> BVH:
     """The BVH (numpy arrays) of patches ``v0 + u e1 + v e2`` (``(T, 3)`` each; quads where ``quad``)."""
     v0, e1, e2 = (np.asarray(a, np.float64) for a in (v0, e1, e2))
@@ -249,24 +284,26 @@ def from_patches(v0, e1, e2, quad, bins: int = BINS, progress: bool = True) -> B
         q = v0 + e1 + e2
         plo = np.where(quad[:, None], np.minimum(plo, q), plo)
         phi = np.where(quad[:, None], np.maximum(phi, q), phi)
-    order, lo, hi, first, count, depth = build_boxes(plo, phi, 1, bins, progress)
+    order, lo, hi, first, count, levels = build_boxes(plo, phi, 1, bins, progress)
+    depth = len(levels)
     patch = np.concatenate([v0, e1, e2, quad[:, None].astype(np.float64), np.zeros((len(v0), 2))], 1)
     leaf = count > 0
     inner = np.flatnonzero(~leaf)
-    inner_id = np.cumsum(~leaf) - 1
+    inner_id = _preorder(first, leaf, levels)  # depth-first rows: a descent reads nearby memory
     if len(inner) == 0:  # one patch: a root whose second child is a degenerate (all-zero) patch
         p = order[0]
         node = np.concatenate([patch[p], np.zeros(ROW)])[None]
         return BVH(node, np.array([[-1 - p, -1]], np.int32), np.concatenate([lo[0], hi[0]]), bool(quad.any()))
     node = np.zeros((len(inner), 2 * ROW))
     child = np.zeros((len(inner), 2), np.int64)
+    row = inner_id[inner]
     for k in range(2):
         c = first[inner] + k
         is_leaf = leaf[c]
         p = order[np.where(is_leaf, first[c], 0)]
-        child[:, k] = np.where(is_leaf, -1 - p, inner_id[c])
+        child[row, k] = np.where(is_leaf, -1 - p, inner_id[c])
         box = np.concatenate([lo[c], hi[c], np.zeros((len(c), ROW - 6))], 1)
-        node[:, ROW * k:ROW * (k + 1)] = np.where(is_leaf[:, None], patch[p], box)
+        node[row, ROW * k:ROW * (k + 1)] = np.where(is_leaf[:, None], patch[p], box)
     assert depth <= STACK, depth
     return BVH(node, child.astype(np.int32), np.concatenate([lo[0], hi[0]]), bool(quad.any()))
 
