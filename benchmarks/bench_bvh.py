@@ -6,7 +6,7 @@ For trimesh icospheres and a marching-cubes surface (a gyroid clipped to a ball,
 ``skimage.measure.marching_cubes``) of about 1k, 80k and 1M triangles, and for coherent rays
 (a 256 x 256 pinhole camera) and incoherent ones (random origins in the mesh's box, random
 directions), prints a Markdown table of closest-hit rays per second (wall clock, median of
-``--repeats`` runs, float32, compile excluded):
+``--repeats`` calls interleaved with the other methods', float32, compile excluded):
 
 * ``bvh``: the JAX BVH traversal (:mod:`jaxrt.geometry._bvh`) inside ``jax.jit``;
 * ``embree``: jaxrt's Embree route (``jax.pure_callback`` into embreex, with the float64
@@ -85,15 +85,22 @@ def random_rays(lo, hi, n, seed=0):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def timed(fn, repeats):
-    """Median wall time of ``repeats`` calls after a warm-up call (which compiles)."""
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def timed_together(fns, repeats):
+    """Median wall and median CPU (this process, all threads) seconds of ``repeats`` calls of each
+    function after a warm-up call (which compiles), the calls interleaved (round robin) so that a
+    busy spell of the shared machine falls on all of them alike. CPU time is the steadier measure
+    there."""
+    for fn in fns.values():
         jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    ws = {k: [] for k in fns}
+    cs = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fn())
+            ws[k].append(time.perf_counter() - t0)
+            cs[k].append(time.process_time() - c0)
+    return {k: (statistics.median(ws[k]), statistics.median(cs[k])) for k in fns}
 
 
 def bench_mesh(name, mesh, ray_sets, repeats, routes):
@@ -118,19 +125,20 @@ def bench_mesh(name, mesh, ray_sets, repeats, routes):
     for kind, (o, d) in ray_sets.items():
         n = len(o)
         o32, d32 = np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)
-        emb = n / timed(lambda: scene.run(o32, d32), repeats)
         jo, jd = jnp.asarray(o32), jnp.asarray(d32)
-        ours = {}
+        fns = {"Embree": lambda: scene.run(o32, d32)}
         for route in routes:
             if route == "brute" and t > 5000:
                 continue
             fn = jax.jit(lambda p, o, d, route=route: _patch.search(p, o, d, 0.0, route))
-            log(f"  {name} {kind} {route} ...")
-            ours[route] = n / timed(lambda: fn(dev, jo, jd), repeats)
+            fns[route] = lambda fn=fn: fn(dev, jo, jd)
+        log(f"  {name} {kind} ...")
+        ours = {k: n / np.array(v) for k, v in timed_together(fns, repeats).items()}
+        emb = ours.pop("Embree")
         _, _, steps = jax.jit(lambda p, o, d: _bvh.query(p.bvh, _patch._hit_columns(False), o, d, 0.0, jnp.inf))(dev, jo, jd)
         steps = np.asarray(steps)
         rows.append((name, t, build, build_embree, kind, ours, emb, float(steps.mean()), int(steps.max())))
-        log(f"  {name} {kind}: " + ", ".join(f"{k} {v / 1e6:.3f}" for k, v in ours.items()) + f", Embree {emb / 1e6:.3f} Mrays/s")
+        log(f"  {name} {kind}: " + ", ".join(f"{k} {v[0] / 1e6:.3f}" for k, v in ours.items()) + f", Embree {emb[0] / 1e6:.3f} Mrays/s")
     return rows
 
 
@@ -158,7 +166,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="1k,80k,1M")
     ap.add_argument("--rays", type=int, default=65536)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--routes", default="bvh,embree,brute")
     ap.add_argument("--render-size", type=int, default=256)
     ap.add_argument("--render-mesh", default="80k", help="size of the gyroid in the render scene")
@@ -178,7 +186,8 @@ def main():
             log(f"{name}: {len(mesh.faces)} triangles")
             rows += bench_mesh(name, mesh, sets, args.repeats, routes)
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, {os.cpu_count()} CPUs, float32, "
-          f"{args.rays} rays per set, wall clock (median of {args.repeats}); Mrays/s")
+          f"{args.rays} rays per set; Mrays/s by wall clock (median of {args.repeats}); ratios to Embree "
+          "by wall clock and, in brackets, by CPU time (steadier on a shared machine)")
     print()
     cols = [r for r in routes if r != "brute"] + (["brute"] if "brute" in routes else [])
     head = ["mesh", "triangles", "build (s) ours / Embree", "rays"] + cols + ["Embree"] + \
@@ -187,9 +196,10 @@ def main():
     print("|" + "---|" * len(head))
     for name, t, build, build_e, kind, ours, emb, smean, smax in rows:
         cells = [name, f"{t:,}", f"{build:.2f} / {build_e:.2f}", kind]
-        cells += [f"{ours[r] / 1e6:.3f}" if r in ours else "-" for r in cols]
-        cells += [f"{emb / 1e6:.3f}"]
-        cells += [f"{ours[r] / emb:.2f}" if r in ours else "-" for r in cols if r != "brute"]
+        cells += [f"{ours[r][0] / 1e6:.3f}" if r in ours else "-" for r in cols]
+        cells += [f"{emb[0] / 1e6:.3f}"]
+        cells += [f"{ours[r][0] / emb[0]:.2f} ({ours[r][1] / emb[1]:.2f})" if r in ours else "-"
+                  for r in cols if r != "brute"]
         cells += [f"{smean:.1f} / {smax}"]
         print("| " + " | ".join(cells) + " |", flush=True)
     if args.no_render:
@@ -207,15 +217,17 @@ def main():
           f"pixels, 1 point light, max_depth 1 (camera + shadow + mirror + its shadow = {4 * n:,} rays); "
           f"load and build {load:.2f} s")
     print()
-    print("| route | compile (s) | render (s) | Mrays/s |")
-    print("|---|---|---|---|")
+    print("| route | compile (s) | render (s) | Mrays/s | render CPU (s) |")
+    print("|---|---|---|---|---|")
+    fns, first = {}, {}
     for route in [r for r in routes if r != "brute"]:
-        log(f"  render {route} ...")
+        log(f"  render {route}: compiling ...")
         t0 = time.perf_counter()
         jax.block_until_ready(jaxrt.render(scene, accel=route))
-        first = time.perf_counter() - t0
-        t = timed(lambda: jaxrt.render(scene, accel=route), args.repeats)
-        print(f"| {route} | {max(first - t, 0):.1f} | {t:.3f} | {4 * n / t / 1e6:.3f} |", flush=True)
+        first[route] = time.perf_counter() - t0
+        fns[route] = lambda route=route: jaxrt.render(scene, accel=route)
+    for route, (t, c) in timed_together(fns, args.repeats).items():
+        print(f"| {route} | {max(first[route] - t, 0):.1f} | {t:.3f} | {4 * n / t / 1e6:.3f} | {c:.3f} |", flush=True)
 
 
 if __name__ == "__main__":

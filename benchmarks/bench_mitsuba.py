@@ -408,7 +408,7 @@ STAGE_LABELS = {
     "shading": "shading (lights, Lambert)", "shadow_rays": "shadow rays (occlusion)",
     "fresnel_refract": "Fresnel + refraction", "compaction": "wavefront compaction (nonzero + gathers)",
     "concat": "children concatenation", "sample_branch": "branch sampling",
-    "scatter": "pixel scatter-add", "glue": "level glue (weights, selects, children)",
+    "scatter": "pixel scatter-add", "glue": "level glue (normal flip, dots, weights, child rays)",
 }
 
 
@@ -454,11 +454,52 @@ def _stage(op_name: str) -> str:
     return "glue"
 
 
+def _op_names(text: str) -> dict[str, str]:
+    """Instruction name -> ``op_name`` metadata in compiled HLO text. An instruction without
+    metadata takes the first one in the computation it calls, else its first operand's (a cumsum's
+    reduce-window carries none, but its input does)."""
+    import re
+
+    names, first_in, calls, operands = {}, {}, {}, {}
+    comp = None
+    for line in text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%([\w.\-]+) \(", line)
+        if head:
+            comp = head.group(1)
+            continue
+        ins = re.match(r"^\s*(?:ROOT )?%([\w.\-]+) = [^(]*?[\w\-]+\(([^)]*)\)", line)
+        if not ins:
+            continue
+        name = ins.group(1)
+        operands[name] = re.findall(r"%([\w.\-]+)", ins.group(2))
+        meta = re.search(r'metadata=\{op_name="([^"]*)"', line)
+        if meta:
+            names[name] = meta.group(1)
+            if comp is not None:
+                first_in.setdefault(comp, meta.group(1))
+        called = re.search(r"calls=%([\w.\-]+)", line)
+        if called:
+            calls[name] = called.group(1)
+
+    def resolve(name, depth=0):
+        if name in names:
+            return names[name]
+        if calls.get(name) in first_in:
+            return first_in[calls[name]]
+        if depth < 8:
+            for op in operands.get(name, []):
+                found = resolve(op, depth + 1)
+                if found:
+                    return found
+        return ""
+
+    return {name: resolve(name) for name in operands}
+
+
 def profile(name, scene, spp, log):
     """Sum the XLA CPU op times of one forward render by integrator stage."""
     import glob
     import gzip
-    import re
 
     from jaxrt import _render as R
 
@@ -470,8 +511,7 @@ def profile(name, scene, spp, log):
         dev = R._on_device(scene, dtype)
         h = scene.camera.height
         compiled = R._render_rows.lower(dev, merged, jnp.asarray(0, jnp.uint32), plan, 0, h).compile()
-        text = compiled.as_text()
-        op_names = dict(re.findall(r'%([\w.\-]+) = [^\n]*?metadata=\{op_name="([^"]*)"', text))
+        op_names = _op_names(compiled.as_text())
         run = lambda s: jax.block_until_ready(compiled(dev, merged, jnp.asarray(s, jnp.uint32), 0))  # noqa: E731
         run(0)
         t0 = time.perf_counter()
@@ -499,6 +539,50 @@ def profile(name, scene, spp, log):
     log(f"  profile spp {spp}: wall {wall * 1e3:.0f} ms, op time {total:.0f} ms (both threads): " +
         ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in out["stages"].items()))
     return out
+
+
+def layout_experiment(n=1 << 20, repeats=7):
+    """Our sphere search (rays as ``(N, 3)`` arrays, dots as reductions over the last axis) against
+    the same arithmetic on components (``(3, N)``: every operation elementwise, one fused loop):
+    the cost of the array layout alone. Returns milliseconds per call and the largest difference."""
+    from jaxrt.geometry import _sphere
+
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(n, 3)).astype(np.float32) * 0.1 + np.array([0, 0.5, 4], np.float32)
+    d = rng.normal(size=(n, 3)).astype(np.float32) * 0.2 + np.array([0, 0, -1], np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    center = np.array([[-0.55, 0.5, 0], [0.55, 0.5, 0]], np.float32)
+    radius = np.array([0.5, 0.5], np.float32)
+    sp = _sphere.Spheres(jnp.asarray(center), jnp.asarray(radius), jnp.asarray([0, 1], jnp.int32))
+
+    def components(o, d, tmin=1e-4):  # o, d: (3, N)
+        best, idx = jnp.full(o.shape[1:], jnp.inf, o.dtype), jnp.zeros(o.shape[1:], jnp.int32)
+        for k in range(len(radius)):
+            ox, oy, oz = o[0] - center[k, 0], o[1] - center[k, 1], o[2] - center[k, 2]
+            b = ox * d[0] + oy * d[1] + oz * d[2]
+            px, py, pz = ox - b * d[0], oy - b * d[1], oz - b * d[2]
+            disc = radius[k] ** 2 - (px * px + py * py + pz * pz)
+            s = jnp.sqrt(jnp.maximum(disc, 0.0))
+            t = jnp.where(disc >= 0, jnp.where(-b - s > tmin, -b - s, jnp.where(-b + s > tmin, -b + s, jnp.inf)), jnp.inf)
+            better = t < best
+            best, idx = jnp.where(better, t, best), jnp.where(better, k, idx)
+        return best, idx
+
+    variants = {"ours: (N, 3) arrays": (jax.jit(lambda o, d: _sphere.search(sp, o, d, 1e-4)[:2]), (o, d)),
+                "components: (3, N) arrays": (jax.jit(components), (o.T.copy(), d.T.copy()))}
+    out = {}
+    with jax.enable_x64(False):
+        results = []
+        for label, (fn, args) in variants.items():
+            args = tuple(jnp.asarray(a) for a in args)
+            results.append(jax.block_until_ready(fn(*args)))
+            _, times, _ = timed(lambda s: jax.block_until_ready(fn(*args)), list(range(repeats + 1)))
+            out[label] = statistics.median(times) * 1e3
+    (ta, _), (tb, _) = results
+    finite = np.isfinite(np.asarray(ta))
+    same = bool((finite == np.isfinite(np.asarray(tb))).all())
+    diff = float(np.abs(np.asarray(ta)[finite] - np.asarray(tb)[finite]).max(initial=0.0))
+    return dict(rays=n, spheres=len(radius), ms=out, max_diff=diff, same_hits=same)
 
 
 def level_occupancy(scene, spp):
@@ -605,8 +689,9 @@ def report(res) -> str:
             out += ["", f"**Where our forward time goes** (spp {p['spp']}, one render: wall {_fmt_ms(p['wall_ms'])} ms, "
                     f"XLA op time {_fmt_ms(p['op_ms'])} ms summed over threads):", "",
                     "| stage | op time (ms) | share |", "|---|---|---|"]
+            total = sum(p["stages"].values())
             for k, v in p["stages"].items():
-                out.append(f"| {STAGE_LABELS.get(k, k)} | {_fmt_ms(v)} | {100 * v / p['op_ms']:.0f}% |")
+                out.append(f"| {STAGE_LABELS.get(k, k)} | {_fmt_ms(v)} | {100 * v / total:.0f}% |")
             lv = p["levels"]
             out += ["", f"Wavefront occupancy ({lv['camera_rays']} camera rays): " + "; ".join(
                 f"level {x['level']}: {x['slots']} slots, {x['alive']} live ({100 * x['alive'] / x['slots']:.0f}%), "
@@ -617,6 +702,13 @@ def report(res) -> str:
         out += ["## Compile time of a depth-8 gradient (glass)", "",
                 f"`jax.jit(jax.value_and_grad(loss))`, max_depth 8, spp 1, w.r.t. {', '.join(d8['params'])}: "
                 f"compile {d8['compile_s']:.1f} s, then {_fmt_ms(d8['time_ms'])} ms per call.", ""]
+    if "layout" in res:
+        la = res["layout"]
+        (a_label, a), (b_label, b) = la["ms"].items()
+        out += ["## The array layout alone (sphere search)", "",
+                f"{la['rays']} rays against {la['spheres']} spheres, float32: {a_label} {_fmt_ms(a)} ms (our "
+                f"`geometry._sphere.search`); {b_label} {_fmt_ms(b)} ms for the same arithmetic on components, "
+                f"{a / b:.1f}x faster (same hits: {la['same_hits']}, largest t difference {la['max_diff']:.1e}).", ""]
     return "\n".join(out)
 
 
@@ -643,6 +735,15 @@ def merge(results: list[dict]) -> dict:
     if "depth8" in base:
         for k in ("compile_s", "time_ms"):
             base["depth8"][k] = med([r["depth8"][k] for r in results if "depth8" in r])
+    if "layout" in base:
+        for k in base["layout"]["ms"]:
+            base["layout"]["ms"][k] = med([r["layout"]["ms"][k] for r in results if "layout" in r])
+    for name, s in base["scenes"].items():
+        if "profile" in s:
+            runs = [r["scenes"][name]["profile"] for r in results if "profile" in r["scenes"].get(name, {})]
+            s["profile"]["wall_ms"] = med([p["wall_ms"] for p in runs])
+            s["profile"]["op_ms"] = med([p["op_ms"] for p in runs])
+            s["profile"]["stages"] = {k: med([p["stages"].get(k, 0.0) for p in runs]) for k in s["profile"]["stages"]}
     return base
 
 
@@ -697,6 +798,9 @@ def main(argv=None):
                 s["profile"] = profile(name, scene, args.profile_spp, log)
         if not args.no_grad and "glass" in args.scenes.split(","):
             res["depth8"] = measure_depth8_compile(args.repeats, args.size, log)
+        if args.profile:
+            res["layout"] = layout_experiment()
+            log(f"  layout: {res['layout']['ms']}")
         res["meta"]["load"].append(loadavg())
         res["meta"]["load"] = [res["meta"]["load"]]
         if args.json:

@@ -153,7 +153,9 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
 
 
 def _concat(children):
-    return Rays(*(jnp.concatenate(parts) for parts in zip(*children)))
+    """The children of all rays, interleaved (ray 0's mirror ray, ray 0's refracted ray, ray 1's
+    ...), so a capacity overflow drops both branches alike instead of all refracted rays first."""
+    return Rays(*(jnp.stack(parts, axis=1).reshape((-1,) + parts[0].shape[1:]) for parts in zip(*children)))
 
 
 def _compact(rays: Rays, capacity: int):
@@ -168,7 +170,7 @@ def _compact(rays: Rays, capacity: int):
     out = Rays(rays.o[idx], rays.d[idx], rays.w[idx], rays.sample[idx], rays.alive[idx] & kept)
     rank = count - 1
     lost = rays.alive & (rank >= capacity)
-    dropped = jnp.sum(jnp.where(lost[:, None], jax.lax.stop_gradient(rays.w), 0.0))
+    dropped = jnp.sum(jnp.where(lost[:, None], jax.lax.stop_gradient(rays.w), 0.0)) / 3.0  # mean over channels
     return out, dropped
 
 

@@ -230,12 +230,7 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
             return _tiled(dev, merged, seed, plan, int(tile), progress)
         return _render_rows(dev, merged, seed, plan, 0, h)
 
-    paths = _edge.edge_paths(scene, edge_grad)
-    if paths:
-        step = _edge.auto_step(scene, plan) if edge_step is None else float(edge_step)
-        image, dropped = _edge.differentiate_pixels(core, merged, paths, step)
-    else:
-        image, dropped = core(merged)
+    image, dropped = _edge.render_with(core, merged, scene, plan.spp, edge_grad, edge_step)
     return (image, {"dropped_weight": dropped}) if return_info else image
 
 

@@ -200,7 +200,7 @@ def test_search_under_jvp_jacfwd_and_vmap():
 
 def test_auto_route_and_forced_routes():
     small = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosahedron()))
-    big = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosphere(subdivisions=2)))
+    big = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosphere(subdivisions=3)))
     assert _patch.resolve(small.geometry.patches, "auto") == "brute"  # 20 triangles + the floor
     assert _patch.resolve(big.geometry.patches, "auto") == ("embree" if EMBREE else "bvh")
     assert _patch.resolve(None, "bvh") == "brute"  # nothing to search
@@ -213,7 +213,7 @@ def test_auto_route_and_forced_routes():
         jaxrt.render(small, accel="kd-tree")
     if EMBREE:
         with pytest.raises(RuntimeError, match="freed"):
-            _embree.first(jnp.zeros(4, jnp.int32), jnp.zeros((1, 3)), jnp.ones((1, 3)), 0.0, jnp.inf).block_until_ready()
+            _embree.ask(jnp.zeros(4, jnp.int32), jnp.zeros((1, 3)), jnp.ones((1, 3)), 0.0, jnp.inf).block_until_ready()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -277,10 +277,10 @@ def test_watertight_icosphere_renders_like_the_sphere():
 @pytest.mark.parametrize("accel", ROUTES)
 def test_gradients_through_a_mesh_render(accel):
     """check_grads (forward and reverse against finite differences, float64) through mesh
-    shading and a mirror bounce, with the search on each route: material, light and ambient
-    parameters."""
-    s = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosphere(subdivisions=2), size=(8, 6)))
-    names = ("m.rho", "m.rho_s", "m.p", "m.rho_r", "floor.rho", "lights[0].power", "ambient")
+    shading with shadows, with the search on each route: material, light and ambient
+    parameters. (No bounce: the routes differ only in the search, which every level shares.)"""
+    s = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosphere(subdivisions=2), size=(8, 6), max_depth=0))
+    names = ("m.rho", "m.rho_s", "m.p", "floor.rho", "lights[0].power", "ambient")
     p0 = jaxrt.parameters(s)
     x0 = jnp.concatenate([jnp.ravel(p0[k]) for k in names])
     sizes = [int(np.size(p0[k])) for k in names]

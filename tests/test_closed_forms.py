@@ -300,7 +300,6 @@ def test_default_epsilon_is_1e4_times_the_bounding_box_diagonal():
     d = doc([sph, far_plane], {"m": {"rho": 1}}, [far_light], eye=(0, 0, 5), up=(0, 1, 0))
     s = jaxrt.scene_from_dict(d)
     assert s.settings.epsilon == pytest.approx(1e-4 * math.sqrt(2**2 + 2**2 + 6**2), rel=1e-12)
-    assert make_plan(s).epsilon == s.settings.epsilon
     # quads (4 corners), triangles and transformed mesh vertices count
     quad = {"type": "quad", "corner": [0, 0, 0], "edge1": [3, 0, 0], "edge2": [0, 0, 4], "material": "m"}
     tri = {"type": "triangle", "vertices": [[0, -2, 0], [0, 0, 0], [0, 0, 0.5]], "material": "m"}
@@ -316,7 +315,7 @@ def test_default_epsilon_is_1e4_times_the_bounding_box_diagonal():
     s = jaxrt.scene_from_dict(doc([far_plane], {"m": {}}, [far_light]))
     assert s.settings.epsilon == 1e-4
     s = jaxrt.scene_from_dict(doc([sph], {"m": {}}, render={"epsilon": 0.125}))
-    assert s.settings.epsilon == 0.125 and make_plan(s).epsilon == 0.125
+    assert s.settings.epsilon == 0.125  # test_shadow_rays_ignore_hits_nearer_than_epsilon: the render uses it
 
 
 def test_shadow_rays_ignore_hits_nearer_than_epsilon():
@@ -376,7 +375,8 @@ def test_parameters_overridden_at_zero_render_identically():
     over = {"plastic.rho_s": 0.0, "plastic.rho_t": 0.0, "ambient": 0.0, "plastic.rho_r[2]": 0.0,
             "plastic.eta": 1.0}
     assert make_plan(s, tuple(over)).phong and make_plan(s, tuple(over)).refract
-    np.testing.assert_array_equal(np.asarray(jaxrt.render(s, over)), plain)
+    # the same image up to the order of floating-point additions (the extra terms add exact zeros)
+    np.testing.assert_allclose(np.asarray(jaxrt.render(s, over)), plain, rtol=1e-13, atol=1e-16)
     assert plain.max() > 0.01
 
 

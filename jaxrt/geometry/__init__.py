@@ -52,7 +52,7 @@ class Surface(NamedTuple):
 def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
     """Nearest surface with ``t > tmin`` along each ray; ``kind == MISS`` where there is none.
     ``accel``: how patches are searched (``_patch.resolve``)."""
-    o, d = jax.lax.stop_gradient((o, d))
+    o, d, tmin = jax.lax.stop_gradient((o, d, tmin))
     geom = jax.lax.stop_gradient(geom)
     n = o.shape[0]
     t = jnp.full((n,), jnp.inf, o.dtype)
@@ -79,7 +79,9 @@ def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Arr
     """Whether any surface meets the open segment ``(tmin, tmax)`` of each ray."""
     if geom.patches is None or _patch.resolve(geom.patches, accel) == "brute":
         return closest_hit(geom, o, d, tmin).t < tmax
-    o, d = jax.lax.stop_gradient((o, d))
+    # the search is not differentiated: nothing with a tangent (tmax = the distance to a light moves
+    # with the hit point) may reach Embree's pure_callback, which has no JVP
+    o, d, tmin, tmax = jax.lax.stop_gradient((o, d, tmin, tmax))
     geom = jax.lax.stop_gradient(geom)
     blocked = _patch.occluded(geom.patches, o, d, tmin, tmax, accel)  # any hit: stops at the first blocker
     if geom.spheres is not None or geom.planes is not None:

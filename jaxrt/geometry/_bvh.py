@@ -4,26 +4,28 @@ loads, walked inside the compiled render (JAX).
 **Build.** Binned SAH (pbrt-v4's ``BVHAggregate::buildRecursive``: 12 centroid bins per axis,
 split cost ``area(L) n(L) + area(R) n(R)``), done breadth first: all nodes of a level are split
 at once with array operations over that level's patches, so a level costs a few passes over
-the patches and there is no per-patch or per-node Python loop. Nodes are split down to single
-patches; a node whose centroids the bins cannot separate is split at its middle, and nodes of
-at most ``SMALL`` patches (or below a depth that keeps the tree within ``STACK`` levels) are
-halved along their longest centroid axis. Boxes are
-padded outward by ``PAD`` relative to their size and position, so neither the slab test's
-rounding nor a float32 copy of the scene loses a hit that Moller-Trumbore finds.
+the patches and there is no per-patch or per-node Python loop (about 10 s of CPU and 1.6 GB for
+1.3M triangles). Nodes are split down to single patches. A node whose centroids the bins
+cannot separate is split at its middle; nodes of at most ``SMALL`` patches, and all nodes below
+the depth that keeps the tree within ``STACK`` levels, are halved along their longest
+centroid axis. Boxes are padded outward by ``PAD`` relative to their size and position, so
+neither the slab test's rounding nor a float32 copy of the scene loses a hit that
+Moller-Trumbore finds.
 
 **Layout** (Aila and Laine's): one row per inner node holds both children, so one gather
 fetches everything a traversal step needs. A child is an inner node (its box) or a single
-patch (``v0, e1, e2`` and a quad flag, stored inline: the patch is tested where a box would be).
+patch (``v0, e1, e2`` and a quad flag, stored inline: the patch is tested where a box would
+be). Rows are in depth-first order.
 
 **Query.** Rays are traversed side by side in ``W`` lanes with ``lax.while_loop``; a lane whose
 ray is done writes its answer and takes the next waiting ray, so the long traversals of a few
-rays (grazing ones) do not keep the whole batch waiting. Each lane has a fixed-size stack (the
-tree's depth bounds it). A step visits one inner node: its patch children are intersected
-(Moller-Trumbore, the same test as the brute-force search; among equal ``t`` the lower patch
-index wins, as there), its box children are slab-tested against ``(tmin, t_best)``; of two
-boxes hit the nearer (by entry distance) is visited next and the other pushed with its entry
-distance, and a popped node whose entry is already beyond ``t_best`` is dropped. The any-hit
-query (shadow rays) stops a ray at its first hit in ``(tmin, tmax)``.
+(grazing) rays do not keep the whole batch waiting. Each lane has a stack of ``STACK`` entries.
+A step visits one inner node: its patch children are intersected (Moller-Trumbore, as in the
+brute-force search; among equal ``t`` the lower patch index wins, as there), its box children
+are slab-tested against ``(tmin, t_best)``; of two boxes hit the nearer (by entry distance) is
+visited next and the other pushed with its entry distance, and a popped node whose entry is
+already beyond ``t_best`` is dropped. The any-hit query (shadow rays) stops a ray at its first
+hit in ``(tmin, tmax)``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ SMALL = 4  # nodes of at most this many patches are halved along their longest a
 PAD = 2.0 ** -18  # relative box padding, ~32 float32 ulps
 ROW = 12  # floats per child in a node row: box (lo, hi) or patch (v0, e1, e2, quad flag)
 STACK = 64  # the deepest tree built (levels): the traversal stack's size
-LANES_CPU = 2048  # rays in flight per traversal on CPU (measured best: 1024-2048); elsewhere all
+LANES_CPU = 1024  # rays in flight per traversal on CPU (measured: 256-1024 best, 8192 is 1.6x slower); elsewhere all
 
 
 class BVH(eqx.Module):
@@ -248,8 +250,6 @@ def _node_bounds(first, count, order, plo, phi, level_sizes):
     with np.errstate(over="ignore"):  # coordinates near the float64 limit: an infinite box, still correct
         pad = PAD * (np.maximum(np.abs(lo), np.abs(hi)).max(1, keepdims=True) + (hi - lo).max(1, keepdims=True))
     return lo - pad, hi + pad
-
-
 
 
 def _preorder(first, leaf, levels):

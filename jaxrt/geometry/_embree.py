@@ -2,22 +2,20 @@
 compiled render through ``jax.pure_callback``.
 
 Only the *search* runs here (which patch a ray meets first, or whether a segment is blocked);
-the hit is then rebuilt in JAX from the chosen patch, so ``t`` and every derivative are JAX's.
-The search's inputs are ``stop_gradient``-ed, so ``jax.jvp``, ``jax.grad`` and ``jax.jacfwd``
-pass through the callback; under ``jax.vmap`` it gets the batched rays (and keys) and loops.
+the answer is checked and the hit rebuilt in JAX from the chosen patch
+(:func:`jaxrt.geometry._patch.search`), so ``t`` and every derivative are JAX's. The search's
+inputs are ``stop_gradient``-ed, so ``jax.jvp``, ``jax.grad`` and ``jax.jacfwd`` pass through
+the callback; under ``jax.vmap`` it gets the batched rays (and keys) and loops over them.
 
-Exactness. Embree works in float32 and starts every ray at ``t = 0`` (embreex sets
-``tnear = 0``). A ray's ``tmin`` is honoured by moving its origin to ``o + tmin d``
-(coordinates are taken relative to the centre of the patches' box, where float32 is most
-precise), and every answer is checked against the chosen patch's float64 Moller-Trumbore
-``t``: a ray that met the surface it starts on (a grazing ray, whose ``tmin`` step hardly
-leaves that surface in float32) asks again from an origin nudged off that patch's plane by a
-few float32 ulps of the scene's size, toward the side it travels to. Quads are two triangles.
+Embree works in float32 and starts every ray at ``t = 0`` (embreex sets ``tnear = 0``): a
+ray's ``tmin`` is honoured by moving its origin to ``o + tmin d``, with coordinates relative to
+the centre of the patches' box (where float32 is most precise). Quads are two triangles.
 
 Which scene. The patches are registered (weakly) under a 128-bit digest of their data when
 the scene loads (:func:`register`); the digest travels with the scene as a small int array
-and is all the callback gets besides the rays (handing it the patch arrays would copy them
-at every call). The Embree scene is built on first use and a few are cached.
+and is all the callback gets besides the rays (handing it the patch arrays would copy them at
+every call). The Embree scene is built before the first render (:func:`prepare`) or at the
+first call, and a few are cached.
 """
 
 from __future__ import annotations
@@ -33,7 +31,6 @@ import numpy as np
 
 CACHE = 4  # Embree scenes kept
 FAR = 1e37  # "no limit" for float32 Embree
-NUDGES = 4  # asks per ray at most (the first and up to three from nudged origins)
 
 
 def available() -> bool:
@@ -99,8 +96,7 @@ def _mesh(key: bytes) -> "_Mesh":
 
 
 class _Mesh:
-    """An Embree scene of the patches (triangles; a quad as two), its patch per triangle, and the
-    float64 patches (centred) for checking its answers."""
+    """An Embree scene of the patches (triangles; a quad as two) and its patch per triangle."""
 
     def __init__(self, v0, e1, e2, quad):
         from embreex import rtcore_scene
@@ -121,84 +117,53 @@ class _Mesh:
             prim.append(k)
         verts = (np.concatenate(tri) - self.center).reshape(-1, 3).astype(np.float32)
         self.prim = np.concatenate(prim).astype(np.int32)
-        self.v0, self.e1, self.e2 = v0 - self.center, e1, e2
-        self.nudge = 2.0 ** -19 * max(float(np.abs(verts).max()), 1e-30)  # ~16 float32 ulps of the scene
         self.scene = rtcore_scene.EmbreeScene()
         self._mesh = TriangleMesh(scene=self.scene, vertices=verts,
                                   indices=np.arange(len(verts), dtype=np.int32).reshape(-1, 3))
         self.lock = threading.Lock()  # one query at a time per Embree scene
 
-    def _run(self, org, d32, span):
-        with self.lock:
-            return self.scene.run(np.ascontiguousarray(org, np.float32), d32, dists=span)
-
-    def first(self, o, d, tmin, tmax):
-        """Patch of each ray's first hit in ``(tmin, tmax)``, -1 for none (see the module doc)."""
-        o = np.asarray(o, np.float64) - self.center
-        d = np.asarray(d, np.float64)
+    def ask(self, o, d, tmin, tmax, mask=None):
+        """Patch of each (masked) ray's first hit in ``[tmin, tmax]`` by Embree (float32), -1 for
+        none. ``tmin``, ``tmax``: scalars or per ray."""
         n = len(o)
-        tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
-        tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
-        span = np.ascontiguousarray(np.clip(np.nan_to_num(tmax - tmin, nan=0.0, posinf=FAR), 0.0, FAR), np.float32)
-        org = o + tmin[:, None] * d
-        d32 = np.ascontiguousarray(d, np.float32)
-        found = np.full(n, -1, np.int32)
-        rows = np.arange(n)
-        ids = self._run(org, d32, span)
-        for attempt in range(NUDGES):
-            hit = ids >= 0
-            rows, ids = rows[hit], ids[hit]
-            if not len(rows):
-                break
-            p = self.prim[ids]
-            t, det = _mt(self.v0[p], self.e1[p], self.e2[p], o[rows], d[rows])
-            good = (det != 0) & (t > tmin[rows]) & (t < tmax[rows])
-            found[rows[good]] = p[good]
-            again = ~good & ~(t >= tmax[rows])  # met at or before tmin: the surface the ray starts on
-            if attempt == NUDGES - 1 or not again.any():
-                break
-            rows, p = rows[again], p[again]
-            e1, e2 = self.e1[p], self.e2[p]
-            nrm = np.stack([e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1], e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2],
-                            e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]], 1)
-            nrm /= np.maximum(np.sqrt(np.sum(nrm * nrm, 1, keepdims=True)), 1e-300)
-            side = np.where(np.sum(nrm * d[rows], 1) < 0, -1.0, 1.0)
-            org[rows] += (side * self.nudge)[:, None] * nrm
-            ids = self._run(org[rows], d32[rows], span[rows])
-        return found
+        tmin = np.broadcast_to(tmin, (n,))
+        tmax = np.broadcast_to(tmax, (n,))
+        rows = None if mask is None or mask.all() else np.flatnonzero(mask)
+        if rows is not None:
+            o, d, tmin, tmax = o[rows], d[rows], tmin[rows], tmax[rows]
+        org = (o - self.center.astype(o.dtype)) + tmin[:, None] * d
+        span = np.clip(np.nan_to_num(tmax - tmin, nan=0.0, posinf=FAR), 0.0, FAR)
+        with self.lock:
+            ids = self.scene.run(np.ascontiguousarray(org, np.float32), np.ascontiguousarray(d, np.float32),
+                                 dists=np.ascontiguousarray(span, np.float32))
+        ids = np.where(ids >= 0, self.prim[np.maximum(ids, 0)], -1).astype(np.int32)
+        if rows is None:
+            return ids
+        out = np.full(n, -1, np.int32)
+        out[rows] = ids
+        return out
 
 
-def _mt(v0, e1, e2, o, d):
-    """Moller-Trumbore ``t`` and determinant, as ``_patch._mt`` (numpy, component by component)."""
-    (vx, vy, vz), (ax, ay, az), (bx, by, bz) = v0.T, e1.T, e2.T
-    (ox, oy, oz), (dx, dy, dz) = o.T, d.T
-    px, py, pz = dy * bz - dz * by, dz * bx - dx * bz, dx * by - dy * bx
-    det = ax * px + ay * py + az * pz
-    inv = np.divide(1.0, det, out=np.zeros_like(det), where=det != 0)
-    tx, ty, tz = ox - vx, oy - vy, oz - vz
-    qx, qy, qz = ty * az - tz * ay, tz * ax - tx * az, tx * ay - ty * ax
-    return (bx * qx + by * qy + bz * qz) * inv, det
-
-
-def _host(key, o, d, tmin, tmax):
+def _host(key, o, d, tmin, tmax, *mask):
     """The callback: ``key (..., 4)`` and rays with the same leading (vmapped) axes, each of
     size 1 where that argument is not batched."""
     lead = key.shape[:-1]
     if not lead:
-        return _mesh(key.tobytes()).first(o, d, tmin, tmax)
-    args = (key, o, d, tmin, tmax)
+        return _mesh(key.tobytes()).ask(o, d, tmin, tmax, *mask)
+    args = (key, o, d, tmin, tmax, *mask)
     shape = np.broadcast_shapes(*(a.shape[:len(lead)] for a in args))
     out = np.empty(shape + o.shape[len(lead):-1], np.int32)
     for idx in np.ndindex(*shape):
-        k, oi, di, lo, hi = (a[tuple(min(i, s - 1) for i, s in zip(idx, a.shape[:len(lead)]))] for a in args)
-        out[idx] = _mesh(k.tobytes()).first(oi, di, lo, hi)
+        k, *rest = (a[tuple(min(i, s - 1) for i, s in zip(idx, a.shape[:len(lead)]))] for a in args)
+        out[idx] = _mesh(k.tobytes()).ask(*rest)
     return out
 
 
-def first(key, o, d, tmin, tmax):
-    """Patch index of each ray's first hit in ``(tmin, tmax)`` (-1 for none), by Embree."""
+def ask(key, o, d, tmin, tmax, mask=None):
+    """Patch index of each (masked) ray's first hit in ``[tmin, tmax]`` (-1 for none or unmasked),
+    as Embree sees it in float32 (the caller checks it: :func:`jaxrt.geometry._patch.search`).
+    ``tmin``, ``tmax``: scalars or ``(N,)``."""
     n = o.shape[0]
-    tmin = jnp.broadcast_to(jnp.asarray(tmin, o.dtype), (n,))
-    tmax = jnp.broadcast_to(jnp.asarray(tmax, o.dtype), (n,))
-    return jax.pure_callback(_host, jax.ShapeDtypeStruct((n,), jnp.int32), key, o, d, tmin, tmax,
-                             vmap_method="expand_dims")
+    tmin, tmax = (jnp.asarray(x, o.dtype) for x in (tmin, tmax))
+    args = (key, o, d, tmin, tmax) + (() if mask is None else (mask,))
+    return jax.pure_callback(_host, jax.ShapeDtypeStruct((n,), jnp.int32), *args, vmap_method="expand_dims")

@@ -28,7 +28,10 @@ from . import _bvh, _embree
 
 BLOCK = 64  # patches tested per step of the brute-force scan
 ACCEL = ("auto", "bvh", "embree", "brute")
-BRUTE_MAX = 64  # "auto" searches this many patches or fewer by brute force (benchmarks/bench_bvh.py)
+# "auto" searches this many patches or fewer by brute force: measured crossovers (65536 rays,
+# float32, one core) are 16-32 patches against the Embree route and 128-256 against the BVH
+BRUTE_MAX_EMBREE = 24
+BRUTE_MAX_BVH = 128
 
 
 class Patches(eqx.Module):
@@ -59,18 +62,21 @@ def accelerate(patches: Patches, progress: bool = True) -> Patches:
 
 
 def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
-    """The search route for ``accel``: ``"auto"`` is brute force up to ``BRUTE_MAX`` patches, then
-    Embree on CPU where ``embreex`` imports, else the BVH. A forced route that these patches
-    cannot take (no BVH or key: patches made without :func:`accelerate`; Embree not installed)
-    raises ``ValueError``."""
+    """The search route for ``accel``: ``"auto"`` is Embree on CPU where ``embreex`` imports, else
+    the BVH, and brute force for few patches (``BRUTE_MAX_EMBREE``, ``BRUTE_MAX_BVH``). A forced
+    route that these patches cannot take (no BVH or key: patches made without
+    :func:`accelerate`; Embree not installed) raises ``ValueError``."""
     if accel not in ACCEL:
         raise ValueError(f"accel must be one of {ACCEL}, got {accel!r}")
     if patches is None or accel == "brute":
         return "brute"
     if accel == "auto":
-        if patches.count <= BRUTE_MAX or patches.bvh is None:
+        if patches.bvh is None or patches.key is None:
             return "brute"
-        return "embree" if jax.default_backend() == "cpu" and patches.key is not None and _embree.available() else "bvh"
+        embree = jax.default_backend() == "cpu" and _embree.available()
+        if patches.count <= (BRUTE_MAX_EMBREE if embree else BRUTE_MAX_BVH):
+            return "brute"
+        return "embree" if embree else "bvh"
     if patches.bvh is None or patches.key is None:
         raise ValueError(f"accel={accel!r} needs patches built by jaxrt.geometry._patch.accelerate (a loaded scene)")
     if accel == "embree" and not _embree.available():
@@ -175,11 +181,44 @@ def _hit_columns(quads: bool):
     return hit
 
 
-def _embree_t(patches: Patches, idx, o, d, tmin):
-    """``t`` of the patches Embree chose, recomputed here (``inf`` for none)."""
-    j = jnp.maximum(idx, 0)
-    t, _, _, det = _mt(patches.v0[j], patches.e1[j], patches.e2[j], o, d)
-    return jnp.where((idx >= 0) & (det != 0) & (t > tmin), t, jnp.inf)
+NUDGES = 3  # Embree re-asks for a ray that met the surface it starts on
+
+
+def _embree_first(patches: Patches, o, d, tmin, tmax):
+    """Embree's first hit in ``(tmin, tmax)``, checked here: ``(t, patch)``, ``(inf, -1)`` for none.
+
+    Embree decides in float32; its patch's ``t`` is recomputed with the same Moller-Trumbore as
+    the other routes. A ray that met the surface it starts on (a grazing secondary ray, whose
+    ``tmin`` step hardly leaves that surface in float32) asks again, up to ``NUDGES`` times,
+    from an origin nudged off that patch's plane toward the side it travels to, by ~16 float32
+    ulps of the scene's size (hits that close to the origin are lost, as they are to Embree)."""
+    tmin, tmax = (jnp.asarray(x, o.dtype) for x in (tmin, tmax))
+    rb = patches.bvh.root_box
+    nudge = 2.0 ** -19 * jnp.max(jnp.abs(rb[3:] - rb[:3])) / 2
+
+    def check(idx):
+        j = jnp.maximum(idx, 0)
+        e1, e2 = patches.e1[j], patches.e2[j]
+        t, _, _, det = _mt(patches.v0[j], e1, e2, o, d)
+        found = idx >= 0
+        good = found & _crosses(det, dot(e1, e1), dot(e2, e2)) & (t > tmin) & (t < tmax)
+        again = found & ~good & ~(t >= tmax)  # met at or before tmin
+        return jnp.where(good, t, jnp.inf), jnp.where(good, idx, -1), again, j
+
+    t, idx, again, j = check(_embree.ask(patches.key, o, d, tmin, tmax))
+
+    def retry(state):
+        t, idx, again, j, off, k = state
+        nrm = normalize(cross(patches.e1[j], patches.e2[j]))
+        side = jnp.where(dot(nrm, d) < 0, -1.0, 1.0)
+        off = off + jnp.where(again, side * nudge, 0.0)[:, None] * nrm
+        t2, idx2, again2, j2 = check(_embree.ask(patches.key, o + off, d, tmin, tmax, again))
+        keep = lambda a, b: jnp.where(again, a, b)
+        return keep(t2, t), keep(idx2, idx), again & again2, keep(j2, j), off, k + 1
+
+    state = (t, idx, again, j, jnp.zeros_like(o), 0)
+    t, idx, *_ = jax.lax.while_loop(lambda s: jnp.any(s[2]) & (s[5] < NUDGES), retry, state)
+    return t, idx
 
 
 def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin, accel: str = "brute"):
@@ -190,8 +229,8 @@ def search(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
         t, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, jnp.inf)
         return t, jnp.maximum(i, 0)
     if accel == "embree":
-        idx = _embree.first(patches.key, o, d, tmin, jnp.inf)
-        return _embree_t(patches, idx, o, d, tmin), jnp.maximum(idx, 0)
+        t, idx = _embree_first(patches, o, d, tmin, jnp.inf)
+        return t, jnp.maximum(idx, 0)
     return _brute(patches, o, d, tmin)
 
 
@@ -202,7 +241,7 @@ def occluded(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], t
         _, i, _ = _bvh.query(patches.bvh, _hit_columns(patches.bvh.quads), o, d, tmin, tmax, any_hit=True)
         return i >= 0
     if accel == "embree":
-        return _embree.first(patches.key, o, d, tmin, tmax) >= 0
+        return _embree_first(patches, o, d, tmin, tmax)[1] >= 0
     return _brute(patches, o, d, tmin)[0] < tmax
 
 

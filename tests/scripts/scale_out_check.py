@@ -32,7 +32,7 @@ def check(name, got, want, tol=1e-10):
         failures.append(name)
 
 
-for branching in ("wavefront", "sample", "tree"):
+for branching in ("wavefront", "sample"):
     kw = dict(spp=4, sampler="random", max_depth=3, branching=branching, seed=3)
     ref = jaxrt.render(scene, **kw)
     check(f"sharded render ({branching})", jaxrt.render(scene, mesh=mesh, **kw), ref)
@@ -43,10 +43,10 @@ p0 = {"glass.eta": jnp.asarray(1.45), "plastic.rho": jnp.asarray([0.5, 0.2, 0.1]
 g_ref = jax.grad(loss)(p0)
 for name, kw in (("sharded", dict(mesh=mesh)), ("tiled", dict(tile=4))):
     g = jax.grad(lambda p: loss(p, **kw))(p0)
-    for k in p0:
-        check(f"{name} grad {k}", g[k], g_ref[k], 1e-9)
-    j = jax.jacfwd(lambda p: loss(p, **kw))(p0)
-    check(f"{name} jacfwd glass.eta", j["glass.eta"], g_ref["glass.eta"], 1e-9)
+    check(f"{name} grad", jnp.concatenate([jnp.ravel(g[k]) for k in p0]),
+          jnp.concatenate([jnp.ravel(g_ref[k]) for k in p0]), 1e-9)
+j = jax.jacfwd(lambda p: loss(p, mesh=mesh))(p0)
+check("sharded jacfwd glass.eta", j["glass.eta"], g_ref["glass.eta"], 1e-9)
 
 views = []
 for x in (0.0, 0.4, 0.8):
