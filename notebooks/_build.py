@@ -446,7 +446,8 @@ i, j = np.unravel_index(np.argmax(np.abs(corr - np.eye(len(corr)))), corr.shape)
 print(f"strongest correlation: {result.components[i]} with {result.components[j]}: {corr[i, j]:+.2f}")
 res = result.residual_images[0].sum(-1)
 m = ax[1].imshow(res, cmap="RdBu_r", vmin=-4 * sigma, vmax=4 * sigma); ax[1].axis("off")
-ax[1].set_title("residual render - target (R+G+B): noise only"); plt.colorbar(m, ax=ax[1], fraction=0.046)
+ax[1].set_title("residual render - target (R+G+B): noise only")
+plt.colorbar(m, ax=ax[1], fraction=0.046).set_label("radiance")
 plt.tight_layout(); plt.show()'''),
     md("""
 ## A view that cannot tell: no highlight
@@ -538,7 +539,7 @@ if W <= 64:   # CI: three programs and a small reference
              "--ref-spp", "16", "--ref-depth", "6", "--repeats", "1"]
 else:         # every knob once: about 13 programs
     knobs = ["--sweep", "spp,depth,precision,fresnel,branching,specialization", "--spps", "1,4",
-             "--depths", "1-2", "--ref-spp", "64", "--repeats", "3"]
+             "--depths", "1-2", "--ref-spp", "36", "--repeats", "2"]
 args = ["bench", "default", "--size", f"{W}x{H}", "--out", out] + knobs
 print("jaxrt " + " ".join(shlex.quote(a) for a in args))
 t0 = time.perf_counter()
