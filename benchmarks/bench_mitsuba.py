@@ -627,7 +627,8 @@ def report(res) -> str:
     out = [f"# jaxrt vs Mitsuba 3 ({m['size']}x{m['size']}, CPU)", "",
            f"{m['cpu']}, {m['cores']} cores; jax {m['jax']} (float32, wavefront), Mitsuba {m['mitsuba']} "
            f"(llvm_ad_rgb, {m['threads']} threads). Runs merged: {m.get('runs', 1)} (medians of times). "
-           f"Load average at start/end of each run: {m['load']}.", ""]
+           "1/5/15-minute load averages at the start -> end of each run: "
+           + "; ".join(" -> ".join("/".join(f"{x:.1f}" for x in la) for la in pair) for pair in m["load"]) + ".", ""]
     for name, s in res["scenes"].items():
         rows = s["forward"]
         ours = [r for r in rows if r["renderer"] == "jaxrt"]
@@ -716,7 +717,7 @@ def merge(results: list[dict]) -> dict:
     """Medians of the times over several runs (errors, gradients: the first run's)."""
     base = json.loads(json.dumps(results[0]))
     base["meta"]["runs"] = len(results)
-    base["meta"]["load"] = [r["meta"]["load"] for r in results]
+    base["meta"]["load"] = [pair for r in results for pair in r["meta"]["load"]]
 
     def med(values):
         return statistics.median(values)
@@ -801,8 +802,7 @@ def main(argv=None):
         if args.profile:
             res["layout"] = layout_experiment()
             log(f"  layout: {res['layout']['ms']}")
-        res["meta"]["load"].append(loadavg())
-        res["meta"]["load"] = [res["meta"]["load"]]
+        res["meta"]["load"] = [res["meta"]["load"] + [loadavg()]]  # one [start, end] pair per run
         if args.json:
             with open(args.json, "w", encoding="utf-8") as f:
                 json.dump(res, f, indent=1)

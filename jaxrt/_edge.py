@@ -133,8 +133,8 @@ def footprint(scene, material: str) -> float:
 # move by STEP_SAMPLES sample spacings (1 / sqrt(spp) pixels) over +-h, but never more than
 # MAX_PIXELS pixels, where the curvature of the loss (pixels changing as edges enter and leave
 # them) starts to bias the difference.
-STEP_SAMPLES = 1.0
-MAX_PIXELS = 0.25
+STEP_SAMPLES = 2.0
+MAX_PIXELS = 0.35
 
 
 def auto_step(scene, spp: int, path: str) -> float:

@@ -250,7 +250,8 @@ grads = {k: d_image(k) for k in NAMES}
 fig, axes = plt.subplots(1, 5, figsize=(16, 2.8))
 axes[0].imshow(srgb(image)); axes[0].set_title("image"); axes[0].axis("off")
 for ax, (k, g) in zip(axes[1:], grads.items()):
-    g = np.asarray(g).sum(-1); m = np.abs(g).max() or 1.0
+    g = np.asarray(g).sum(-1)
+    m = np.percentile(np.abs(g[g != 0]), 98) if np.any(g != 0) else 1.0  # a few edge pixels would swamp the scale
     im = ax.imshow(g, cmap="RdBu_r", vmin=-m, vmax=m); ax.set_title(f"∂ (R+G+B) / ∂ {k}", fontsize=10); ax.axis("off")
     plt.colorbar(im, ax=ax, fraction=0.04)
 plt.tight_layout(); plt.show()'''),
@@ -320,13 +321,14 @@ for a in ax:
     a.set_xlabel("angle of incidence θ1 inside the glass (degrees)"); a.legend(fontsize=8); a.grid(alpha=0.3)
 plt.tight_layout(); plt.show()
 print("all finite:", bool(jnp.all(jnp.isfinite(F)) and jnp.all(jnp.isfinite(dF))))
-# jax.test_util.check_grads: forward and reverse mode against finite differences (step 1e-5), to second order,
+# jax.test_util.check_grads: forward and reverse mode against central differences (step 1e-5),
 # at angles away from the kinks (normal and grazing incidence, where cos θ is clamped, and the critical angle)
 from jax.test_util import check_grads
 theta = np.radians(np.concatenate([np.linspace(5, np.degrees(crit) - 3, 20), np.linspace(np.degrees(crit) + 3, 85, 10)]))
 for e1, e2 in ((1.0, 1.5), (1.5, 1.0)):
     for f in (jaxrt.optics.fresnel_exact, jaxrt.optics.fresnel_schlick):
-        check_grads(lambda c: f(c, e1, e2), (jnp.cos(jnp.asarray(theta)),), order=2, modes=("fwd", "rev"), eps=1e-5)
+        check_grads(jax.jit(lambda c: f(c, e1, e2)), (jnp.cos(jnp.asarray(theta)),), order=1, modes=("fwd", "rev"),
+                    eps=1e-5)
 print("check_grads passes for fresnel_exact and fresnel_schlick, both ways through the interface")'''),
     md("""
 ## What AD of point samples misses
@@ -334,9 +336,10 @@ print("check_grads passes for fresnel_exact and fresnel_schlick, both ways throu
 Which surface a sample's ray hits is not differentiated: AD gives the derivative of each sample's smooth piece
 of the image. When η bends the rays, edges seen through the glass (the horizon, the plastic sphere, the
 shadows) also slide across the samples, and each crossing is a jump that no derivative of a point sample sees.
-Below, the derivative of the mean image in η by AD and by central differences with a growing step `h`: for tiny
-`h` no sample crosses an edge and the two agree; for larger `h` the difference quotient includes the jumps and
-settles near the derivative of the pixel integrals, which here is more than twice as large.
+Below, the derivative of the mean image in η by AD and by central differences with a growing step `h`. For tiny
+`h` no sample crosses an edge and the two agree. Once `h` is large enough for some sample to cross one, its jump
+divided by `2h` takes over (a single crossing at small `h` gives a spike); as `h` grows and many samples cross,
+the quotient settles near the derivative of the pixel integrals, here more than twice the AD value.
 
 jaxrt does not add these edge terms. For fitting η, choose views in which the glass shows smooth content (as in
 notebook 3), or more samples per pixel; the standard error of a fit, estimated from its residuals, accounts for

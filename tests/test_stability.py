@@ -7,21 +7,28 @@ rho_s at 0 and 1; eta in {1 exactly, 1 + 1e-6, 1.5, 4}; rays exactly at the crit
 one rounding step either side; grazing incidence; the shadow terminator ``n.l = 0``; a point
 light 1e-3 and 1e3 away; scenes scaled by 1e-3 and 1e3; zero-area mesh triangles; rays exactly
 parallel to (and lying in) a plane or a triangle.
+
+Each function is evaluated on a whole batch of extreme points at once (``jit(vmap(...))``), so a
+test compiles one small program per dtype; the renders are tiny (8 x 7 pixels, depth 1).
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
+import jaxrt
 from jaxrt import _lights, _shading
 from jaxrt._math import normalize, safe_div, safe_pow, safe_sqrt
 from jaxrt._optics import fresnel_exact, fresnel_schlick, reflect, refract, refract_cos2_sq
+from jaxrt.geometry import _patch, _plane
 
 DTYPES = ["float64", "float32"]
 P_GRID = [0.5, 1.0, 100.0, 1e4]
@@ -39,28 +46,37 @@ def finite(*trees):
     return all(bool(jnp.all(jnp.isfinite(x))) for t in trees for x in jax.tree.leaves(t))
 
 
-def grads(f, *args):
-    """``(value, jax.grad, jax.jacfwd)`` of a scalar function in every argument."""
-    argnums = tuple(range(len(args)))
-    return f(*args), jax.grad(f, argnums)(*args), jax.jacfwd(f, argnums)(*args)
+def batched(f):
+    """``jit(vmap(x -> (f(x), grad f(x), jacfwd f(x))))`` for scalar ``f`` of a tuple of arrays."""
+    def one(args):
+        return f(*args), jax.grad(lambda a: f(*a))(args), jax.jacfwd(lambda a: f(*a))(args)
+    return jax.jit(jax.vmap(one))
+
+
+def rows(dt, *columns):
+    """A batch of argument tuples: each column stacked to an array of ``dt``."""
+    return tuple(jnp.asarray(np.asarray(c, np.float64), dt) for c in columns)
 
 
 def agree(a, b, rtol=1e-5):
-    """Reverse and forward mode alike, to rounding: relative to the largest entry, and absolute
-    at 16 ulps of 1 (the functions here have O(1) intermediates, whose rounding the two modes
-    accumulate in different orders)."""
+    """Reverse and forward mode alike, to rounding: relative to the largest entry of each row,
+    and absolute at 16 ulps of 1 (the functions have O(1) intermediates, whose rounding the two
+    modes accumulate in different orders)."""
     ulp = float(np.finfo(np.asarray(a).dtype).eps)
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * float(np.max(np.abs(b), initial=0.0)) + 16 * ulp)
+    a, b = a.reshape(a.shape[0], -1), b.reshape(b.shape[0], -1)
+    scale = np.max(np.abs(b), axis=1, keepdims=True)
+    bad = np.abs(a - b) > rtol * scale + 16 * ulp
+    assert not bad.any(), f"rows {np.argwhere(bad.any(1))[:, 0].tolist()}: {a[bad][:4]} vs {b[bad][:4]}"
 
 
-def central(f, args, i, h):
-    """Central difference of scalar ``f`` in argument ``i`` (float64)."""
-    up = list(args)
-    dn = list(args)
-    up[i] = args[i] + h
-    dn[i] = args[i] - h
-    return (float(f(*up)) - float(f(*dn))) / (2 * h)
+def agree_all(g, j, keep=None):
+    """Every argument's gradient from both modes alike (on the rows ``keep``)."""
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(j)):
+        a, b = np.asarray(a), np.asarray(b)
+        if keep is not None:
+            a, b = a[keep], b[keep]
+        agree(a, b)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -73,83 +89,87 @@ def _lobe_points(dt):
             1e-8, 1e-3, 0.5, float(1 - fi.eps), 1.0]
 
 
+_pow = batched(safe_pow)
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("p", P_GRID)
-def test_safe_pow_is_finite_at_and_near_zero(dtype, p):
+def test_safe_pow_is_finite_at_and_near_zero(dtype):
     with precision(dtype) as dt:
-        for x in _lobe_points(dt):
-            v, g, j = grads(safe_pow, jnp.asarray(x, dt), jnp.asarray(p, dt))
-            assert finite(v, g, j), (x, p, v, g, j)
-            agree(g, j)
-            if x == 0.0:  # max(0, v.r)^p is 0 at 0 with zero derivatives (one-sided, from the lit side)
-                assert float(v) == 0.0 and float(g[0]) == 0.0 and float(g[1]) == 0.0
+        xs, ps = zip(*itertools.product(_lobe_points(dt), P_GRID))
+        val, g, j = _pow(rows(dt, xs, ps))
+        assert finite(val, g, j)
+        agree_all(g, j)
+        zero = np.asarray(xs) == 0.0  # 0 at 0 with zero derivatives (one-sided, from the lit side)
+        assert not np.any(np.asarray(val)[zero]) and not np.any(np.asarray(g[0])[zero]) and not np.any(np.asarray(g[1])[zero])
 
 
-@pytest.mark.parametrize("p", P_GRID)
-def test_safe_pow_matches_finite_differences_off_zero(p):
-    for x in (1e-3, 0.1, 0.5, 0.9, 0.999):
-        _, g, _ = grads(safe_pow, jnp.asarray(x), jnp.asarray(p))
-        hx = min(1e-7, x * 1e-4) if p < 100 else 1e-9
-        gx = central(safe_pow, (x, p), 0, hx)
-        gp = central(safe_pow, (x, p), 1, 1e-6 * max(1.0, p))
-        np.testing.assert_allclose(float(g[0]), gx, rtol=1e-5, atol=1e-300)
-        np.testing.assert_allclose(float(g[1]), gp, rtol=1e-5, atol=1e-300)
+def test_safe_pow_matches_finite_differences_off_zero():
+    xs, ps = map(np.array, zip(*itertools.product([1e-3, 0.1, 0.5, 0.9, 0.999], P_GRID)))
+    _, g, _ = _pow(rows(np.float64, xs, ps))
+    f = jax.jit(jax.vmap(safe_pow))
+    hx = np.where(ps < 100, np.minimum(1e-7, xs * 1e-4), 1e-9)
+    hp = 1e-6 * np.maximum(1.0, ps)
+    fdx = (f(xs + hx, ps) - f(xs - hx, ps)) / (2 * hx)
+    fdp = (f(xs, ps + hp) - f(xs, ps - hp)) / (2 * hp)
+    np.testing.assert_allclose(g[0], fdx, rtol=1e-5, atol=1e-300)
+    np.testing.assert_allclose(g[1], fdp, rtol=1e-5, atol=1e-300)
 
 
-def _frame(dt):
-    n = jnp.asarray([0.0, 0.0, 1.0], dt)
-    l = jnp.asarray(normalize(np.array([0.3, -0.2, 0.9])), dt)
-    return n, l
-
-
-def _view(l, n, cos, dt):
-    """A unit view direction with ``v.r_l = cos`` (computed in float64, then cast)."""
-    l64, n64 = np.asarray(l, np.float64), np.asarray(n, np.float64)
-    r = 2 * n64 * (n64 @ l64) - l64
+def _view(l, n, cos):
+    """A unit view direction with ``v.r_l = cos`` (float64)."""
+    r = 2 * n * (n @ l) - l
     u = np.cross(r, [0.3, 1.0, 0.2])
     u /= np.linalg.norm(u)
-    return jnp.asarray(cos * r + math.sqrt(1 - cos * cos) * u, dt)
+    return cos * r + math.sqrt(1 - cos * cos) * u
+
+
+def _lit(rho, p, li, n, l, v):
+    """Lambert plus Phong at one point, summed over the channels."""
+    return jnp.sum(_shading.lambert(rho, li, n, l) + _shading.phong(rho, p, li, n, l, v))
+
+
+_lit_b = batched(_lit)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("p", P_GRID)
-@pytest.mark.parametrize("rho_s", [0.0, 1.0])
-def test_phong_at_and_near_the_edge_of_its_lobe(dtype, p, rho_s):
+def test_phong_at_and_near_the_edge_of_its_lobe(dtype):
+    """v.r_l from -1e-3 through exactly 0 to 1, every p, rho and rho_s at 0 and 1."""
+    n = np.array([0.0, 0.0, 1.0])
+    l = np.array([0.3, -0.2, 0.9]) / np.linalg.norm([0.3, -0.2, 0.9])
+    cosines = [-1e-3, -1e-7, 0.0, 1e-7, 1e-3, 0.5, 1.0]
+    grid = list(itertools.product(cosines, P_GRID, [0.0, 1.0]))
     with precision(dtype) as dt:
-        n, l = _frame(dt)
-        li = jnp.asarray([1.0, 2.0, 3.0], dt)
-        for cos in (-1e-3, -1e-7, 0.0, 1e-7, 1e-3, 0.5, 1.0):
-            v = _view(l, n, cos, dt) if cos != 1.0 else reflect(l, n)
-            f = lambda rs, p, li, n, l, v: jnp.sum(_shading.phong(rs, p, li, n, l, v))
-            val, g, j = grads(f, jnp.asarray(rho_s, dt), jnp.asarray(p, dt), li, n, l, v)
-            assert finite(val, g, j), (cos, p, val, g, j)
-            for a, b in zip(g, j):
-                agree(a, b)
-            if cos < 0:
-                assert float(val) == 0.0 and all(float(jnp.max(jnp.abs(a))) == 0.0 for a in g)
+        vs = [_view(l, n, c) if c != 1.0 else 2 * n * (n @ l) - l for c, _, _ in grid]
+        args = rows(dt, [[r] * 3 for _, _, r in grid], [p for _, p, _ in grid], [[1.0, 2.0, 3.0]] * len(grid),
+                    [n] * len(grid), [l] * len(grid), vs)
+        val, g, j = _lit_b(args)
+        assert finite(val, g, j)
+        agree_all(g, j)
+        lobe = jax.vmap(lambda *a: jnp.sum(_shading.phong(*a)))(args[0], args[1], args[2], args[3], args[4], args[5])
+        behind = np.array([c < 0 for c, _, _ in grid])
+        assert not np.any(np.asarray(lobe)[behind])  # outside the lobe: exactly 0 ...
+        gp = np.asarray(g[1])  # ... and so is its derivative in p (the diffuse term has none)
+        assert not np.any(gp[behind])
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("rho", [0.0, 1.0])
-def test_lambert_and_phong_at_the_shadow_terminator(dtype, rho):
-    """n.l exactly 0 and one rounding step either side: the diffuse and Phong terms are 0 (or
+def test_lambert_and_phong_at_the_shadow_terminator(dtype):
+    """n.l exactly 0 and one rounding step to either side: the diffuse and Phong terms are 0 (or
     tiny) with finite derivatives in every argument, both AD modes alike."""
     with precision(dtype) as dt:
-        n = jnp.asarray([0.0, 0.0, 1.0], dt)
-        li = jnp.asarray([1.0, 2.0, 3.0], dt)
-        v = jnp.asarray(normalize(np.array([0.3, 0.1, 0.9])), dt)
         tiny = float(np.finfo(dt).eps)
-        for lz in (-tiny, 0.0, tiny, 1e-3):
-            l = normalize(jnp.asarray([1.0, 0.0, lz], dt))
-            for p in P_GRID:
-                f = lambda r, p, li, n, l, v: jnp.sum(_shading.lambert(r, li, n, l) + _shading.phong(r, p, li, n, l, v))
-                val, g, j = grads(f, jnp.asarray([rho, rho, rho], dt), jnp.asarray(p, dt), li, n, l, v)
-                assert finite(val, g, j), (lz, p)
-                for a, b in zip(g, j):
-                    agree(a, b)
-                if lz <= 0:
-                    assert float(val) == 0.0
-                    assert float(jnp.max(jnp.abs(g[0]))) == 0.0 and float(jnp.max(jnp.abs(g[2]))) == 0.0
+        n = np.array([0.0, 0.0, 1.0])
+        v = np.array([0.3, 0.1, 0.9]) / np.linalg.norm([0.3, 0.1, 0.9])
+        grid = list(itertools.product([-tiny, 0.0, tiny, 1e-3], P_GRID, [0.0, 1.0]))
+        ls = [np.array([1.0, 0.0, lz]) / np.linalg.norm([1.0, 0.0, lz]) for lz, _, _ in grid]
+        args = rows(dt, [[r] * 3 for _, _, r in grid], [p for _, p, _ in grid], [[1.0, 2.0, 3.0]] * len(grid),
+                    [n] * len(grid), ls, [v] * len(grid))
+        val, g, j = _lit_b(args)
+        assert finite(val, g, j)
+        agree_all(g, j)
+        dark = np.array([lz <= 0 for lz, _, _ in grid])
+        assert not np.any(np.asarray(val)[dark])
+        assert not np.any(np.asarray(g[0])[dark]) and not np.any(np.asarray(g[2])[dark])  # d/drho, d/dL_i
 
 
 # ------------------------------------------------------------------------------------------------
@@ -158,13 +178,12 @@ def test_lambert_and_phong_at_the_shadow_terminator(dtype, rho):
 # ------------------------------------------------------------------------------------------------
 
 def critical_cosines(ratio, dt):
-    """``(below, at, above)``: cosines of incidence one rounding step on the refracting side of
-    the critical angle, the one where ``1 - ratio^2 (1 - cos^2)`` is exactly 0 when there is one
-    in this dtype (else the first TIR cosine), and one step into total internal reflection."""
+    """``(below, at, above)``: the largest cosine of incidence at which ``1 - ratio^2 (1 - cos^2)``
+    is <= 0 in this dtype (exactly at the critical angle, or the last total internal reflection),
+    and one rounding step to either side (``below`` is the first that refracts)."""
     t = np.dtype(dt).type
     k = lambda c: float(refract_cos2_sq(jnp.asarray(c, dt), jnp.asarray(ratio, dt)))
     c = t(math.sqrt(1 - 1 / float(ratio) ** 2))
-    # walk to the largest cosine with k <= 0 (k grows with the cosine)
     while k(c) > 0:
         c = np.nextafter(c, t(0))
     while k(np.nextafter(c, t(1))) <= 0:
@@ -172,86 +191,104 @@ def critical_cosines(ratio, dt):
     return np.nextafter(c, t(1)), c, np.nextafter(c, t(0))
 
 
-def _fresnels():
-    return [pytest.param(f, id=f.__name__) for f in (fresnel_exact, fresnel_schlick)]
+FRESNELS = [pytest.param(f, id=f.__name__) for f in (fresnel_exact, fresnel_schlick)]
+_fresnel_b = {f: batched(f) for f in (fresnel_exact, fresnel_schlick)}
+
+
+def _incidences(dt):
+    """(cos1, eta1, eta2, where both AD modes must agree) over the whole grid."""
+    fi = np.finfo(dt)
+    out = []
+    for eta in ETA_GRID:
+        for e1, e2 in ((1.0, eta), (eta, 1.0)):
+            for c in (0.0, float(fi.tiny), 1e-6, 0.3, 0.7, float(1 - fi.eps), 1.0):
+                # at the grazing floor the eta derivatives are rounding noise around 0
+                out.append((c, e1, e2, c > 1e-9))
+            if e1 > e2:  # exactly critical: the derivative is noise around 0 from the TIR side
+                out += [(float(c), e1, e2, False) for c in critical_cosines(e1 / e2, dt)]
+    return out
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("fresnel", _fresnels())
-@pytest.mark.parametrize("eta", ETA_GRID)
-def test_fresnel_is_finite_over_every_incidence(dtype, fresnel, eta):
+@pytest.mark.parametrize("fresnel", FRESNELS)
+def test_fresnel_is_finite_over_every_incidence(dtype, fresnel):
     with precision(dtype) as dt:
-        cosines = [0.0, float(np.finfo(dt).tiny), 1e-6, 0.3, 0.7, float(1 - np.finfo(dt).eps), 1.0]
-        for eta1, eta2 in ((1.0, eta), (eta, 1.0)):
-            critical = [float(c) for c in critical_cosines(eta1 / eta2, dt)] if eta1 > eta2 else []
-            for c in cosines + critical:
-                val, g, j = grads(fresnel, jnp.asarray(c, dt), jnp.asarray(eta1, dt), jnp.asarray(eta2, dt))
-                assert finite(val, g, j), (eta1, eta2, c, val, g, j)
-                assert 0.0 <= float(val) <= 1.0
-                # both modes alike, except where the derivatives are rounding noise around 0: at
-                # the grazing floor (in eta) and exactly at the critical angle
-                if c > 1e-9 and c not in critical:
-                    for a, b in zip(g, j):
-                        agree(a, b)
+        pts = _incidences(dt)
+        c, e1, e2, keep = map(np.array, zip(*pts))
+        val, g, j = _fresnel_b[fresnel](rows(dt, c, e1, e2))
+        assert finite(val, g, j)
+        assert bool(jnp.all((val >= 0) & (val <= 1)))
+        agree_all(g, j, keep.astype(bool))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("fresnel", _fresnels())
-@pytest.mark.parametrize("eta", [1.0 + 1e-6, 1.5, 4.0])
-def test_fresnel_at_the_critical_angle(dtype, fresnel, eta):
+@pytest.mark.parametrize("fresnel", FRESNELS)
+def test_fresnel_at_the_critical_angle(dtype, fresnel):
     """Exactly at the critical angle and one rounding step to either side, seen from the dense
-    side: F is 1 in total internal reflection, climbs continuously to it, and every derivative is
-    finite (the square root's derivative is infinite only in the limit, which no float reaches)."""
+    side: F is 1 in total internal reflection, within a square root of a rounding step of 1 on
+    the refracting side, and every derivative is finite (the square root's derivative is
+    infinite only in the limit, which no float reaches)."""
     with precision(dtype) as dt:
-        below, at, above = critical_cosines(eta, dt)
-        fs = {}
-        for name, c in (("below", below), ("at", at), ("above", above)):
-            val, g, j = grads(fresnel, jnp.asarray(c, dt), jnp.asarray(eta, dt), jnp.asarray(1.0, dt))
-            assert finite(val, g, j), (name, c, g, j)
-            fs[name] = float(val)
-        assert fs["at"] == 1.0 and fs["above"] == 1.0  # k <= 0: total internal reflection
-        # the refracting side is within a square root of a rounding step of 1
-        assert 0.99 < fs["below"] <= 1.0
+        etas = [1.0 + 1e-6, 1.5, 4.0]
+        cs = [critical_cosines(eta, dt) for eta in etas]
+        c = [x for trio in cs for x in trio]
+        e1 = [eta for eta in etas for _ in range(3)]
+        val, g, j = _fresnel_b[fresnel](rows(dt, c, e1, [1.0] * len(c)))
+        assert finite(val, g, j)
+        below, at, above = np.asarray(val, np.float64).reshape(-1, 3).T
+        assert np.all(at == 1.0) and np.all(above == 1.0)
+        assert np.all((below > 0.99) & (below <= 1.0))
 
 
-@pytest.mark.parametrize("fresnel", _fresnels())
-@pytest.mark.parametrize("eta", [1.5, 4.0])
-def test_fresnel_matches_finite_differences_near_the_critical_angle(fresnel, eta):
-    _, at, _ = critical_cosines(eta, np.float64)
-    for c in (float(at) * (1 + 1e-3), float(at) * (1 + 1e-2), float(at) * (1 - 1e-3)):
-        _, g, _ = grads(fresnel, jnp.asarray(c), jnp.asarray(eta), jnp.asarray(1.0))
-        h = 1e-9
-        for i in range(3):
-            fd = central(fresnel, (c, eta, 1.0), i, h)
-            np.testing.assert_allclose(float(g[i]), fd, rtol=1e-5, atol=1e-7)
+@pytest.mark.parametrize("fresnel", FRESNELS)
+def test_fresnel_matches_finite_differences_near_the_critical_angle(fresnel):
+    pts = []
+    for eta in (1.5, 4.0):
+        _, at, _ = critical_cosines(eta, np.float64)
+        pts += [(float(at) * s, eta) for s in (1 + 1e-3, 1 + 1e-2, 1 - 1e-3)]
+    c, e1 = map(np.array, zip(*pts))
+    e2 = np.ones_like(c)
+    _, g, _ = _fresnel_b[fresnel](rows(np.float64, c, e1, e2))
+    f = jax.jit(jax.vmap(fresnel))
+    h = 1e-9
+    for i, args in enumerate([(c, e1, e2)] * 3):
+        up, dn = list(args), list(args)
+        up[i], dn[i] = args[i] + h, args[i] - h
+        fd = (f(*up) - f(*dn)) / (2 * h)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-5, atol=1e-7)
+
+
+def _refracted(v, n, ratio):
+    return jnp.sum(refract(v, n, ratio)[0] * jnp.asarray([1.0, 2.0, 3.0], v.dtype))
+
+
+_refract_b = batched(_refracted)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("eta", ETA_GRID)
-def test_refract_is_finite_at_grazing_critical_and_normal_incidence(dtype, eta):
+def test_refract_is_finite_at_grazing_critical_and_normal_incidence(dtype):
     with precision(dtype) as dt:
-        n = jnp.asarray([0.0, 0.0, 1.0], dt)
-        for eta1, eta2 in ((1.0, eta), (eta, 1.0)):
-            ratio = eta1 / eta2
-            cs = [0.0, float(np.finfo(dt).tiny), 1e-6, 0.5, 1.0]
-            if eta1 > eta2:
-                cs += [float(c) for c in critical_cosines(ratio, dt)]
-            for c in cs:
-                s = math.sqrt(max(0.0, 1 - c * c))
-                v = jnp.asarray([s, 0.0, c], dt)
-                f = lambda v, n, r: jnp.sum(refract(v, n, r)[0] * jnp.asarray([1.0, 2.0, 3.0], dt))
-                val, g, j = grads(f, v, n, jnp.asarray(ratio, dt))
-                assert finite(val, g, j), (eta1, eta2, c)
-                t, tir = refract(v, n, jnp.asarray(ratio, dt))
-                if bool(tir):
-                    assert float(jnp.max(jnp.abs(t))) == 0.0
-                else:
-                    assert abs(float(jnp.dot(t, t)) - 1.0) < (1e-5 if dt == np.float32 else 1e-12)
+        pts = []
+        for eta in ETA_GRID:
+            for e1, e2 in ((1.0, eta), (eta, 1.0)):
+                cs = [0.0, float(np.finfo(dt).tiny), 1e-6, 0.5, 1.0]
+                if e1 > e2:
+                    cs += [float(c) for c in critical_cosines(e1 / e2, dt)]
+                pts += [(c, e1 / e2) for c in cs]
+        vs = [[math.sqrt(max(0.0, 1 - c * c)), 0.0, c] for c, _ in pts]
+        args = rows(dt, vs, [[0.0, 0.0, 1.0]] * len(pts), [r for _, r in pts])
+        val, g, j = _refract_b(args)
+        assert finite(val, g, j)
+        t, tir = jax.vmap(refract)(*args)
+        tir = np.asarray(tir)
+        assert not np.any(np.asarray(t)[tir])  # no refracted ray in total internal reflection
+        norm = np.linalg.norm(np.asarray(t, np.float64)[~tir], axis=1)
+        np.testing.assert_allclose(norm, 1.0, atol=1e-5 if dt == np.float32 else 1e-12)
 
 
 def test_refract_and_fresnel_are_continuous_through_eta_one():
-    """eta = 1 exactly: the ray goes straight through and nothing reflects; eta = 1 + 1e-6 is a
-    tiny perturbation of that, in value and in derivative (exact Fresnel is smooth there)."""
+    """eta = 1 exactly: the ray goes straight through and nothing reflects, at any angle (also
+    grazing); eta = 1 + 1e-6 is a tiny perturbation of that, in value and in derivative."""
     n = jnp.asarray([0.0, 0.0, 1.0])
     v = normalize(jnp.asarray([0.4, 0.1, 0.8]))
     for eta in (1.0, 1.0 + 1e-6):
@@ -259,48 +296,130 @@ def test_refract_and_fresnel_are_continuous_through_eta_one():
             t, tir = refract(v, n, jnp.asarray(ratio))
             assert not bool(tir)
             np.testing.assert_allclose(t, -v, atol=1e-5)
-            f, g, _ = grads(fresnel_exact, jnp.dot(v, n), jnp.asarray(1.0), jnp.asarray(eta))
-            assert float(f) < 1e-12 and finite(g)
-    _, g1, _ = grads(fresnel_exact, jnp.dot(v, n), jnp.asarray(1.0), jnp.asarray(1.0))
-    assert all(float(a) == 0.0 for a in g1)  # F = 0 is a minimum in eta
+    c = np.array([0.0, 1e-12, 1e-4, 0.3, 1.0] * 2)
+    e2 = np.array([1.0] * 5 + [1.0 + 1e-6] * 5)
+    val, g, _ = _fresnel_b[fresnel_exact](rows(np.float64, c, np.ones_like(c), e2))
+    assert np.all(np.asarray(val)[:5] == 0.0)  # no interface: F = 0, even at grazing
+    assert not np.any(np.asarray(g[0])[:5]) and not np.any(np.asarray(g[2])[:5])  # a minimum in eta
+    with jax.enable_x64(False):  # float32 too (the plain 1 - (1 - c^2) rounds to 0 for c < 3e-4)
+        val32 = fresnel_exact(jnp.asarray([1e-5, 1e-3], jnp.float32), 1.0, 1.0)
+        assert not np.any(np.asarray(val32))
 
 
 # ------------------------------------------------------------------------------------------------
 # Lights at the extremes, and the safe building blocks at their singular points.
 # ------------------------------------------------------------------------------------------------
 
+def _point_light(pos, power, x):
+    inc = _lights.point(pos, power, x[None])
+    return jnp.sum(inc.li) + jnp.sum(inc.l * jnp.asarray([1.0, 2.0, 3.0], x.dtype)) + jnp.sum(inc.tmax)
+
+
+_point_b = batched(_point_light)
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("dist", [0.0, 1e-3, 1.0, 1e3])
-def test_point_light_at_every_distance(dtype, dist):
+def test_point_light_at_every_distance(dtype):
     with precision(dtype) as dt:
-        x = jnp.asarray([[0.1, 0.2, 0.3], [-1.0, 0.5, 2.0]], dt)
-        direction = normalize(jnp.asarray([0.3, 1.0, -0.2], dt))
-        pos = x[0] + dist * direction
-
-        def f(pos, power, x):
-            inc = _lights.point(pos, power, x)
-            return jnp.sum(inc.li) + jnp.sum(inc.l * jnp.asarray([1.0, 2.0, 3.0], dt)) + jnp.sum(inc.tmax)
-
-        val, g, j = grads(f, pos, jnp.asarray([300.0, 200.0, 100.0], dt), x)
-        assert finite(val, g, j), (dist, val, g, j)
-        inc = _lights.point(pos, jnp.asarray([300.0, 200.0, 100.0], dt), x)
-        if dist > 0:
-            expect = 300.0 / (4 * math.pi * dist * dist)
-            assert float(inc.li[0, 0]) == pytest.approx(expect, rel=1e-5)
-        else:  # a light at the shading point itself gives nothing (not inf)
-            assert float(inc.li[0, 0]) == 0.0
+        x = np.array([0.1, 0.2, 0.3])
+        u = np.array([0.3, 1.0, -0.2]) / np.linalg.norm([0.3, 1.0, -0.2])
+        dists = [0.0, 1e-3, 1.0, 1e3]
+        args = rows(dt, [x + d * u for d in dists], [[300.0, 200.0, 100.0]] * 4, [x] * 4)
+        val, g, j = _point_b(args)
+        assert finite(val, g, j)
+        agree_all(g, j)
+        li = np.asarray(jax.vmap(lambda p, f, x: _lights.point(p, f, x[None]).li[0, 0])(*args), np.float64)
+        assert li[0] == 0.0  # a light at the shading point itself gives nothing, not inf
+        np.testing.assert_allclose(li[1:], 300.0 / (4 * math.pi * np.array(dists[1:]) ** 2), rtol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_safe_blocks_at_their_singular_points(dtype):
     with precision(dtype) as dt:
-        for x in (-1.0, 0.0, float(np.finfo(dt).smallest_subnormal), 1.0):
-            assert finite(grads(safe_sqrt, jnp.asarray(x, dt)))
+        sq = batched(safe_sqrt)
+        assert finite(sq(rows(dt, [-1.0, 0.0, float(np.finfo(dt).smallest_subnormal), 1.0])))
         # (at a subnormal b the derivative -a/b^2 of a/b is itself beyond the dtype's range)
-        for b in (0.0, -0.0, 1e-3, -2.0):
-            assert finite(grads(safe_div, jnp.asarray(1.0, dt), jnp.asarray(b, dt)))
+        dv = batched(safe_div)
+        val, g, j = dv(rows(dt, [1.0] * 4, [0.0, -0.0, 1e-3, -2.0]))
+        assert finite(val, g, j) and float(val[0]) == 0.0
         assert float(safe_div(jnp.asarray(1.0, dt), jnp.asarray(0.0, dt), 7.0)) == 7.0
-        for v in ([0.0, 0.0, 0.0], [float(np.finfo(dt).tiny), 0.0, 0.0], [1.0, 2.0, 3.0]):
-            f = lambda v: jnp.sum(normalize(v) * jnp.asarray([1.0, 2.0, 3.0], dt))
-            assert finite(grads(f, jnp.asarray(v, dt)))
-        assert float(jnp.sum(jnp.abs(normalize(jnp.zeros(3, dt))))) == 0.0
+        nz = batched(lambda v: jnp.sum(normalize(v) * jnp.asarray([1.0, 2.0, 3.0], v.dtype)))
+        val, g, j = nz(rows(dt, [[0.0, 0.0, 0.0], [float(np.finfo(dt).tiny), 0.0, 0.0], [1.0, 2.0, 3.0]]))
+        assert finite(val, g, j) and float(val[0]) == 0.0 and not np.any(np.asarray(g[0])[0])
+
+
+# ------------------------------------------------------------------------------------------------
+# Geometry: zero-area triangles, and rays parallel to or lying in a plane or a triangle.
+# ------------------------------------------------------------------------------------------------
+
+def _patches(v0, e1, e2, dt):
+    z = np.zeros((len(v0), 3, 3))
+    return _patch.Patches(*(jnp.asarray(np.asarray(a, np.float64), dt) for a in (v0, e1, e2, z)),
+                          jnp.zeros(len(v0), bool), jnp.zeros(len(v0), jnp.int32))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_zero_area_triangles_are_never_hit(dtype):
+    """Triangles with a repeated vertex, every ray aimed at the segment they collapse to. A
+    repeated last vertex (e1 == e2) leaves Moller-Trumbore's determinant at rounding noise, not
+    0; before the fix about 3% of these rays hit it, with a zero normal."""
+    rng = np.random.default_rng(0)
+    with precision(dtype) as dt:
+        a, b = rng.normal(size=(2, 64, 3))
+        v0 = np.concatenate([a, a, a])
+        e1 = np.concatenate([b - a, b - a, np.zeros_like(a)])  # (a, b, b), (a, b, a), (a, a, b)
+        e2 = np.concatenate([b - a, np.zeros_like(a), b - a])
+        o = rng.normal(size=(192, 256, 3)) * 3
+        target = v0[:, None] + rng.uniform(0, 1, (192, 256, 1)) * (b - a)[np.arange(192) % 64][:, None]
+        d = target - o
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        hit = _patch._hit_columns(False)
+        for k in range(0, 192, 7):
+            pa = _patches(v0[k:k + 1], e1[k:k + 1], e2[k:k + 1], dt)
+            oo, dd = jnp.asarray(o[k], dt), jnp.asarray(d[k], dt)
+            t, _ = _patch.search(pa, oo, dd, 0.0, "brute")
+            assert not bool(jnp.any(jnp.isfinite(t))), k
+            cols = jnp.concatenate([pa.v0[0], pa.e1[0], pa.e2[0], jnp.zeros(1, dt)])  # the BVH's route
+            tc = jax.vmap(lambda o, d: hit(cols, tuple(o), tuple(d), 0.0))(oo, dd)
+            assert not bool(jnp.any(jnp.isfinite(tc))), k
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_rays_in_a_triangles_plane_miss_it_and_others_still_hit(dtype):
+    """Rays lying in the plane of a triangle (aimed through it, edge-on) have a noise
+    determinant; they miss it, as rays parallel to a plane miss the plane. Rays that cross the
+    plane, even at a shallow angle, still hit exactly where they did."""
+    rng = np.random.default_rng(1)
+    with precision(dtype) as dt:
+        for trial in range(8):
+            a, b, c = rng.normal(size=(3, 3))
+            pa = _patches([a], [b - a], [c - a], dt)
+            s, t = rng.uniform(-3, 3, (2, 256, 1))
+            o = a + s * (b - a) + t * (c - a)  # in the plane
+            s2, t2 = rng.uniform(0.05, 0.45, (2, 256, 1))
+            d = a + s2 * (b - a) + t2 * (c - a) - o  # toward the inside of the triangle
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            tt, _ = _patch.search(pa, jnp.asarray(o, dt), jnp.asarray(d, dt), 0.0, "brute")
+            assert not bool(jnp.any(jnp.isfinite(tt)))
+            # lifted off the plane by 1e-3 and aimed at the same points: ordinary hits
+            n = np.cross(b - a, c - a)
+            n /= np.linalg.norm(n)
+            o2 = o + 1e-3 * n
+            d2 = a + s2 * (b - a) + t2 * (c - a) - o2
+            dist = np.linalg.norm(d2, axis=-1)
+            d2 /= dist[:, None]
+            tt, _ = _patch.search(pa, jnp.asarray(o2, dt), jnp.asarray(d2, dt), 0.0, "brute")
+            np.testing.assert_allclose(tt, dist, rtol=1e-3 if dt == np.float32 else 1e-9)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_rays_parallel_to_a_plane_miss_it(dtype):
+    with precision(dtype) as dt:
+        pl = _plane.Planes(jnp.asarray([[0.0, 0.0, 0.5]], dt), jnp.asarray([[0.0, 0.0, 1.0]], dt),
+                           jnp.zeros(1, jnp.int32))
+        o = jnp.asarray([[0.0, 0.0, 0.5], [1.0, 2.0, 3.0], [0.0, 0.0, 1.0]], dt)  # in, above, above
+        d = jnp.asarray([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.6, 0.8, 0.0]], dt)
+        t, _ = _plane.search(pl, o, d, 0.0)
+        assert not bool(jnp.any(jnp.isfinite(t)))
+        tr, nr = _plane.rebuild(pl, jnp.zeros(3, jnp.int32), o, d)  # the rebuild never sees inf
+        assert finite(tr, nr)

@@ -1,0 +1,242 @@
+"""Derivatives that see edges move (``jaxrt.render(..., edge_grad="fd")``, :mod:`jaxrt._edge`).
+
+The scene: a glass sphere over a high-contrast checker of quads, lit by the ambient term alone
+(no shadow rays: half the cost), 64x48, two bounces (camera -> sphere -> sphere -> floor).
+Changing ``eta`` slides the tile borders, the horizon and the sphere's own inverted picture
+across pixels, so plain AD of the point samples misses nearly all of the derivative.
+
+Cost: every render program is compiled once per module (spp 4, spp 64, and one AD program);
+the slow study (three spp, five starts, timings) is ``benchmarks/bench_edge.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt import _edge
+
+ETA_TRUE = 1.5
+
+
+def checker_doc(width=64, height=48, tiles=4, size=3.0):
+    """A glass sphere (eta 1.5) on a checker floor: a white plane with black quads on it."""
+    s = size / tiles
+    shapes = [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "white"}]
+    for i in range(tiles):
+        for j in range(tiles):
+            if (i + j) % 2:
+                shapes.append({"type": "quad", "corner": [-size / 2 + j * s, 1e-3, -size / 2 + i * s],
+                               "edge1": [0, 0, s], "edge2": [s, 0, 0], "material": "black"})
+    shapes.append({"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "material": "glass"})
+    return {
+        "camera": {"eye": [0, 1.3, 2.4], "look_at": [0, 0.35, 0], "up": [0, 1, 0], "fov": 45,
+                   "width": width, "height": height},
+        "render": {"spp": 4, "sampler": "stratified", "max_depth": 2},
+        "background": [0.1, 0.15, 0.3],
+        "ambient": 1.0,
+        "materials": {"white": {"rho": 0.9}, "black": {"rho": 0.05},
+                      "glass": {"rho_r": 1, "rho_t": 1, "eta": ETA_TRUE}},
+        "shapes": shapes,
+    }
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return jaxrt.scene_from_dict(checker_doc())
+
+
+def _a(x):
+    return jnp.asarray(x, jnp.float64)
+
+
+def _render(scene, eta, **kw):
+    return jaxrt.render(scene, {"glass.eta": eta}, **kw)
+
+
+# ------------------------------------------------------------------------------------- the option
+
+
+def test_the_option_is_checked_before_anything_renders(scene):
+    with pytest.raises(ValueError, match="edge_grad must be one of"):
+        jaxrt.render(scene, edge_grad="edges")
+    with pytest.raises(ValueError, match="unknown parameter path 'glass.etaa'"):
+        jaxrt.render(scene, edge_grad={"glass.etaa"})
+    with pytest.raises(ValueError, match="moves no edge"):
+        jaxrt.render(scene, edge_grad={"white.rho"})
+    with pytest.raises(ValueError, match="edge_step needs edge_grad"):
+        jaxrt.render(scene, edge_step=0.01)
+    with pytest.raises(ValueError, match="positive"):
+        jaxrt.render(scene, edge_grad="fd", edge_step=-0.01)
+    with pytest.raises(ValueError, match="not differenced"):
+        jaxrt.render(scene, edge_grad={"glass.eta"}, edge_step={"black.eta": 0.01})
+    assert _edge.edge_paths(scene, "fd") == ("white.eta", "black.eta", "glass.eta")
+    assert _edge.edge_paths(scene, "ad") == _edge.edge_paths(scene, None) == _edge.edge_paths(scene, ()) == ()
+
+
+def test_the_step_comes_from_the_pixel_footprint(scene):
+    # the sphere (radius 0.5 at 2.53 from the eye, 45 degree field of view, 48 rows) spans 11.7 pixels
+    r = 0.5 * 48 / math.tan(math.radians(22.5)) * 0.5 / math.sqrt(0.8**2 + 2.4**2 - 0.25)
+    assert _edge.footprint(scene, "glass") == pytest.approx(r, rel=1e-9)
+    # the floor is an infinite plane: what is seen through a refracting one spans the image
+    assert _edge.footprint(scene, "white") == 64
+    steps = [_edge.auto_step(scene, spp, "glass.eta") for spp in (1, 4, 16, 64, 256, 1024)]
+    assert steps[0] == steps[1]  # few samples: capped where the curvature of the loss would bias it
+    assert all(a >= b for a, b in zip(steps, steps[1:])) and steps[-1] < steps[0] / 4  # shrinks with spp
+    assert all(s * r <= _edge.MAX_PIXELS * (1 + 1e-12) for s in steps)  # edges move < MAX_PIXELS pixels
+    # twice the image size: twice the footprint, half the step
+    big = jaxrt.scene_from_dict(checker_doc(128, 96))
+    assert _edge.auto_step(big, 64, "glass.eta") == pytest.approx(_edge.auto_step(scene, 64, "glass.eta") / 2)
+
+
+# ------------------------------------------------------------------ spp 4: AD modes and the fit
+
+
+def test_the_image_is_the_same_and_every_ad_mode_agrees(scene):
+    """Only eta is differentiated: every mode runs the compiled primal program (no AD program) and
+    gives exactly the central difference of the image."""
+    kw = dict(spp=4)
+    eta = _a(1.45)
+    h = _edge.auto_step(scene, 4, "glass.eta")
+    f = lambda e: _render(scene, e, edge_grad="fd", **kw)
+    image = _render(scene, eta, **kw)
+    np.testing.assert_array_equal(f(eta), image)
+    np.testing.assert_array_equal(_render(scene, eta, edge_grad="ad", **kw), image)
+    want = (_render(scene, eta + h, **kw) - _render(scene, eta - h, **kw)) / (2 * h)
+    assert float(jnp.max(jnp.abs(want))) > 1.0  # edges cross pixels: the derivative is not small
+
+    y, t = jax.jvp(f, (eta,), (_a(2.0),))
+    np.testing.assert_array_equal(y, image)
+    np.testing.assert_allclose(t, 2.0 * want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jax.jacfwd(f)(eta), want, rtol=1e-12, atol=1e-12)
+    y, lin = jax.linearize(f, eta)
+    np.testing.assert_allclose(lin(_a(-0.5)), -0.5 * want, rtol=1e-12, atol=1e-12)
+    w = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, image.shape))
+    g = jax.grad(lambda e: jnp.sum(w * f(e)))(eta)
+    np.testing.assert_allclose(g, jnp.sum(w * want), rtol=1e-12)
+    _, pullback = jax.vjp(f, eta)
+    np.testing.assert_allclose(pullback(w)[0], g, rtol=1e-12)
+    # the dropped weight has a zero tangent; edge_step overrides the step
+    _, (t_img, t_info) = jax.jvp(lambda e: _render(scene, e, edge_grad="fd", return_info=True, **kw), (eta,), (_a(1.0),))
+    assert float(t_info["dropped_weight"]) == 0.0
+    _, t2 = jax.jvp(lambda e: _render(scene, e, edge_grad={"glass.eta"}, edge_step=2 * h, **kw), (eta,), (_a(1.0),))
+    np.testing.assert_allclose(t2, (_render(scene, eta + 2 * h, **kw) - _render(scene, eta - 2 * h, **kw)) / (4 * h),
+                               rtol=1e-12, atol=1e-12)
+
+
+def _newton(residual_and_jacobian, loss, x, lo=1.01, hi=3.0, max_iter=40, xtol=1e-9):
+    """Gauss-Newton on one scalar with a line search on the loss that doubles the step while the
+    loss falls (a staircase of point samples can block a too-short step) and halves it when the
+    first doubling finds no descent. Stops where the derivative's direction gives no descent."""
+    r, jac = residual_and_jacobian(x)
+    current = float(r @ r)
+    for _ in range(max_iter):
+        g, hess = float(jac @ r), float(jac @ jac)
+        if hess == 0 or g == 0:
+            return x
+        s = -g / hess
+        at = lambda t: min(max(x + t * s, lo), hi)
+        best, best_loss, t = None, current, 1.0
+        for _ in range(12):
+            if best is not None and at(t) == best:
+                break
+            value = loss(at(t))
+            if value < best_loss:
+                best, best_loss = at(t), value
+            elif best is not None:
+                break
+            t *= 2
+        t = 1.0
+        while best is None and t > 1e-9:
+            t /= 2
+            value = loss(at(t))
+            if value < current:
+                best, best_loss = at(t), value
+        if best is None:
+            return x  # no descent along the derivative: a stationary point of the method
+        step, x, current = best - x, best, best_loss
+        if abs(step) < xtol or current == 0:
+            return x
+        r, jac = residual_and_jacobian(x)
+    return x
+
+
+@pytest.mark.parametrize("start", [1.1, 2.5])
+def test_a_fit_of_eta_from_far_starts_finds_the_truth(scene, start):
+    """Clean target (same spp and seed): the fit with the edge-aware derivative reaches the true
+    eta to 1e-5 from both ends of the range (benchmarks/bench_edge.py: from 1.1, 1.3, 1.6, 2.0, 2.5;
+    with plain AD 4 of those 5 stop at false stationary points 0.46 to 1.0 away)."""
+    kw = dict(spp=4)
+    target = np.asarray(_render(scene, _a(ETA_TRUE), **kw))
+
+    def residual_and_jacobian(x):
+        image, d = jax.jvp(lambda e: _render(scene, e, edge_grad="fd", **kw), (_a(x),), (_a(1.0),))
+        return np.ravel(np.asarray(image) - target), np.ravel(np.asarray(d))
+
+    def loss(x):
+        return float(np.sum((np.asarray(_render(scene, _a(x), **kw)) - target) ** 2))
+
+    eta = _newton(residual_and_jacobian, loss, start)
+    assert abs(eta - ETA_TRUE) < 1e-5, f"stopped at {eta} from {start}"
+
+
+def test_eta_and_smooth_parameters_together_in_every_mode(scene):
+    """eta by difference, ``ambient`` (which enters affinely, so its exact derivative is a unit
+    difference) by AD, in one jit-compiled program: jvp, jacfwd, linearize, grad and vjp agree."""
+    kw = dict(spp=4)
+    h = _edge.auto_step(scene, 4, "glass.eta")
+    img = lambda th: jaxrt.render(scene, {"glass.eta": th[0], "ambient": th[1]}, edge_grad="fd", **kw)
+    plain = lambda th: jaxrt.render(scene, {"glass.eta": th[0], "ambient": th[1]}, **kw)
+    th = _a([1.45, 0.8])
+    w = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (48, 64, 3)))
+    t = _a([0.7, -1.3])
+
+    @jax.jit
+    def modes(th):
+        loss = lambda th: jnp.sum(w * img(th))
+        _, jt = jax.jvp(img, (th,), (t,))
+        _, lin = jax.linearize(img, th)
+        _, pullback = jax.vjp(img, th)
+        want = jnp.stack([(plain(th.at[0].add(h)) - plain(th.at[0].add(-h))) / (2 * h),
+                          plain(th.at[1].add(1.0)) - plain(th)], -1)
+        return jt, lin(t), jax.jacfwd(img)(th), jax.grad(loss)(th), pullback(w)[0], want
+
+    jt, lt, jac, g, vjp, want = modes(th)
+    assert float(jnp.max(jnp.abs(want[..., 1]))) > 0.01  # the image depends on the ambient term
+    np.testing.assert_allclose(jac, want, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(jt, want @ t, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(lt, jt, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(g, jnp.einsum("hwc,hwcn->n", w, want), rtol=1e-9)
+    np.testing.assert_allclose(vjp, g, rtol=1e-12)
+
+
+# ---------------------------------------------------- spp 64: against a 256-spp finite difference
+
+
+def test_the_eta_derivative_matches_a_256_spp_difference_where_plain_ad_does_not(scene):
+    """d/d eta of the sum of squared differences to a target at eta 1.5, at eta 1.4 and spp 64,
+    against the same loss differentiated through the central difference of a 256-spp render (four
+    other seeds of the stratified sampler: 4 x 64 jittered samples per pixel) with the same step,
+    which moves the edges across about 6 of its sample spacings."""
+    kw = dict(spp=64)
+    eta = _a(1.4)
+    h = _edge.auto_step(scene, 64, "glass.eta")
+    assert 2 * h * _edge.footprint(scene, "glass") * 16 > 4  # the reference crosses many samples
+    target = _render(scene, _a(ETA_TRUE), **kw)
+    loss = lambda e, mode: jnp.sum((_render(scene, e, edge_grad=mode, **kw) - target) ** 2)
+    g_edge = float(jax.grad(loss)(eta, "fd"))
+    image = _render(scene, eta, **kw)
+    d_ref = sum(_render(scene, eta + h, seed=s, **kw) - _render(scene, eta - h, seed=s, **kw)
+                for s in (1, 2, 3, 4)) / (4 * 2 * h)
+    g_ref = float(jnp.sum(2 * (image - target) * d_ref))
+    g_ad = float(jax.grad(loss)(eta, "ad"))
+    assert abs(g_edge / g_ref - 1) < 0.05, (g_edge, g_ref)
+    assert abs(g_ad / g_ref - 1) > 0.5, (g_ad, g_ref)  # the point samples miss the edges
+    # plain AD is still there and unchanged
+    g_default = float(jax.grad(lambda e: jnp.sum((_render(scene, e, **kw) - target) ** 2))(eta))
+    assert g_default == g_ad
