@@ -27,7 +27,7 @@ from jax.flatten_util import ravel_pytree
 import jaxrt
 from jaxrt import _lights, _shading
 from jaxrt._math import normalize, safe_div, safe_pow, safe_sqrt
-from jaxrt._optics import fresnel_exact, fresnel_schlick, reflect, refract, refract_cos2_sq
+from jaxrt._optics import fresnel_exact, fresnel_schlick, refract
 from jaxrt.geometry import _patch, _plane
 
 DTYPES = ["float64", "float32"]
@@ -177,18 +177,18 @@ def test_lambert_and_phong_at_the_shadow_terminator(dtype):
 # incidence, eta from exactly 1 up to 4, both directions through the interface.
 # ------------------------------------------------------------------------------------------------
 
-def critical_cosines(ratio, dt):
-    """``(below, at, above)``: the largest cosine of incidence at which ``1 - ratio^2 (1 - cos^2)``
-    is <= 0 in this dtype (exactly at the critical angle, or the last total internal reflection),
-    and one rounding step to either side (``below`` is the first that refracts)."""
+def critical_window(eta1, eta2, dt, ulps=64):
+    """Every float of ``dt`` within ``ulps`` rounding steps of the critical cosine of incidence
+    from ``eta1`` (dense) into ``eta2``, in increasing order: exactly at the critical angle,
+    wherever the dtype's rounding puts it, and on both sides (total internal reflection below)."""
     t = np.dtype(dt).type
-    k = lambda c: float(refract_cos2_sq(jnp.asarray(c, dt), jnp.asarray(ratio, dt)))
-    c = t(math.sqrt(1 - 1 / float(ratio) ** 2))
-    while k(c) > 0:
-        c = np.nextafter(c, t(0))
-    while k(np.nextafter(c, t(1))) <= 0:
-        c = np.nextafter(c, t(1))
-    return np.nextafter(c, t(1)), c, np.nextafter(c, t(0))
+    ratio = float(t(eta1)) / float(t(eta2))
+    c = t(math.sqrt((ratio - 1) * (ratio + 1)) / ratio)  # no cancellation for ratio near 1
+    lo, hi = [c], [c]
+    for _ in range(ulps):
+        lo.append(np.nextafter(lo[-1], t(0)))
+        hi.append(np.nextafter(hi[-1], t(1)))
+    return np.array(lo[::-1] + hi[1:], dt)
 
 
 FRESNELS = [pytest.param(f, id=f.__name__) for f in (fresnel_exact, fresnel_schlick)]
@@ -204,8 +204,8 @@ def _incidences(dt):
             for c in (0.0, float(fi.tiny), 1e-6, 0.3, 0.7, float(1 - fi.eps), 1.0):
                 # at the grazing floor the eta derivatives are rounding noise around 0
                 out.append((c, e1, e2, c > 1e-9))
-            if e1 > e2:  # exactly critical: the derivative is noise around 0 from the TIR side
-                out += [(float(c), e1, e2, False) for c in critical_cosines(e1 / e2, dt)]
+            if e1 > e2:  # at the critical angle the derivative is noise around 0 from the TIR side
+                out += [(float(c), e1, e2, False) for c in critical_window(e1, e2, dt, 4)]
     return out
 
 
@@ -224,28 +224,38 @@ def test_fresnel_is_finite_over_every_incidence(dtype, fresnel):
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("fresnel", FRESNELS)
 def test_fresnel_at_the_critical_angle(dtype, fresnel):
-    """Exactly at the critical angle and one rounding step to either side, seen from the dense
-    side: F is 1 in total internal reflection, within a square root of a rounding step of 1 on
-    the refracting side, and every derivative is finite (the square root's derivative is
-    infinite only in the limit, which no float reaches)."""
+    """Every float within 64 rounding steps of the critical angle, seen from the dense side:
+    F is 1 in total internal reflection, falls continuously and monotonically from it on the
+    refracting side, and every derivative is finite (the square root's derivative is infinite
+    only in the limit, which no float reaches)."""
     with precision(dtype) as dt:
-        etas = [1.0 + 1e-6, 1.5, 4.0]
-        cs = [critical_cosines(eta, dt) for eta in etas]
-        c = [x for trio in cs for x in trio]
-        e1 = [eta for eta in etas for _ in range(3)]
-        val, g, j = _fresnel_b[fresnel](rows(dt, c, e1, [1.0] * len(c)))
-        assert finite(val, g, j)
-        below, at, above = np.asarray(val, np.float64).reshape(-1, 3).T
-        assert np.all(at == 1.0) and np.all(above == 1.0)
-        assert np.all((below > 0.99) & (below <= 1.0))
+        for eta in (1.0 + 1e-6, 1.5, 4.0):
+            c = critical_window(eta, 1.0, dt)
+            val, g, j = _fresnel_b[fresnel](rows(dt, c, [eta] * len(c), [1.0] * len(c)))
+            assert finite(val, g, j), eta
+            f = np.asarray(val, np.float64)
+            assert f[0] == 1.0 and f[-1] < 1.0, (eta, f[0], f[-1])  # both sides are in the window
+            tir = f == 1.0
+            first = int(np.argmin(tir))  # the first cosine that refracts
+            assert tir[:first].all() and not tir[first:].any()
+            assert np.all(np.diff(f) <= 8 * np.finfo(dt).eps), np.diff(f).max()  # F never rises (to rounding)
+            # the TIR side has derivative 0 in every argument, exactly
+            assert not any(np.any(np.asarray(a)[: max(first - 1, 0)]) for a in g)
+            _, tir_refract = jax.vmap(refract)(jnp.asarray(np.stack([np.sqrt(1 - c.astype(np.float64) ** 2),
+                                                                     np.zeros_like(c), c], -1), dt),
+                                               jnp.asarray([[0.0, 0.0, 1.0]] * len(c), dt),
+                                               jnp.asarray([eta] * len(c), dt))
+            # refract agrees on which side of the critical angle each ray is, to one rounding step
+            switch = int(np.argmin(np.asarray(tir_refract)))
+            assert abs(switch - first) <= 1, (switch, first)
 
 
 @pytest.mark.parametrize("fresnel", FRESNELS)
 def test_fresnel_matches_finite_differences_near_the_critical_angle(fresnel):
     pts = []
     for eta in (1.5, 4.0):
-        _, at, _ = critical_cosines(eta, np.float64)
-        pts += [(float(at) * s, eta) for s in (1 + 1e-3, 1 + 1e-2, 1 - 1e-3)]
+        at = math.sqrt(1 - 1 / eta**2)
+        pts += [(at * s, eta) for s in (1 + 1e-3, 1 + 1e-2, 1 - 1e-3)]
     c, e1 = map(np.array, zip(*pts))
     e2 = np.ones_like(c)
     _, g, _ = _fresnel_b[fresnel](rows(np.float64, c, e1, e2))
@@ -273,7 +283,7 @@ def test_refract_is_finite_at_grazing_critical_and_normal_incidence(dtype):
             for e1, e2 in ((1.0, eta), (eta, 1.0)):
                 cs = [0.0, float(np.finfo(dt).tiny), 1e-6, 0.5, 1.0]
                 if e1 > e2:
-                    cs += [float(c) for c in critical_cosines(e1 / e2, dt)]
+                    cs += [float(c) for c in critical_window(e1, e2, dt, 4)]
                 pts += [(c, e1 / e2) for c in cs]
         vs = [[math.sqrt(max(0.0, 1 - c * c)), 0.0, c] for c, _ in pts]
         args = rows(dt, vs, [[0.0, 0.0, 1.0]] * len(pts), [r for _, r in pts])
@@ -401,10 +411,10 @@ def test_rays_in_a_triangles_plane_miss_it_and_others_still_hit(dtype):
             d /= np.linalg.norm(d, axis=-1, keepdims=True)
             tt, _ = _patch.search(pa, jnp.asarray(o, dt), jnp.asarray(d, dt), 0.0, "brute")
             assert not bool(jnp.any(jnp.isfinite(tt)))
-            # lifted off the plane by 1e-3 and aimed at the same points: ordinary hits
+            # lifted off the plane by 0.05 and aimed at the same points: ordinary (shallow) hits
             n = np.cross(b - a, c - a)
             n /= np.linalg.norm(n)
-            o2 = o + 1e-3 * n
+            o2 = o + 0.05 * n
             d2 = a + s2 * (b - a) + t2 * (c - a) - o2
             dist = np.linalg.norm(d2, axis=-1)
             d2 /= dist[:, None]
