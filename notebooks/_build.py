@@ -341,9 +341,9 @@ Below, the derivative of the mean image in η by AD and by central differences w
 divided by `2h` takes over (a single crossing at small `h` gives a spike); as `h` grows and many samples cross,
 the quotient settles near the derivative of the pixel integrals, here more than twice the AD value.
 
-jaxrt does not add these edge terms. For fitting η, choose views in which the glass shows smooth content (as in
-notebook 3), or more samples per pixel; the standard error of a fit, estimated from its residuals, accounts for
-the mismatch."""),
+`render` differentiates the point samples (the default), so these edge terms are not in its derivatives. For
+fitting η, choose views in which the glass shows smooth content (as in notebook 3), or more samples per pixel;
+the standard error of a fit, estimated from its residuals, accounts for the mismatch."""),
     code('''
 ad = float(jnp.mean(grads["glass.eta"]))
 mean_at = lambda e: float(jnp.mean(jaxrt.render(scene, {**params, "glass.eta": jnp.asarray(e)})))

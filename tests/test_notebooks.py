@@ -47,14 +47,16 @@ def _execute(path):
 
 
 @pytest.fixture(scope="module")
-def executed():
-    """Every notebook, executed once (side by side); by name, the future of its executed copy."""
+def executed(request):
+    """The selected notebooks, each executed once (side by side); by name, the future of its executed copy."""
+    selected = [item.callspec.params["name"] for item in request.session.items
+                if getattr(item, "originalname", None) == "test_notebook_executes"]
     with pytest.MonkeyPatch.context() as mp:  # the kernels inherit the environment when they start
         mp.setenv("JAXRT_NOTEBOOK_WIDTH", "64")
         # the inline backend draws every figure (a plotting error fails the cell) and keeps it as PNG
         mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
         with ThreadPoolExecutor(max_workers=JOBS) as pool:
-            futures = {name: pool.submit(_execute, path) for name, path in zip(NAMES, NOTEBOOKS)}
+            futures = {name: pool.submit(_execute, os.path.join(FOLDER, name)) for name in selected}
             for f in futures.values():
                 f.exception()  # wait for all, inside the patched environment
     return futures

@@ -433,3 +433,187 @@ def test_rays_parallel_to_a_plane_miss_it(dtype):
         assert not bool(jnp.any(jnp.isfinite(t)))
         tr, nr = _plane.rebuild(pl, jnp.zeros(3, jnp.int32), o, d)  # the rebuild never sees inf
         assert finite(tr, nr)
+
+
+# ------------------------------------------------------------------------------------------------
+# Whole renders over the grid of extremes.
+# ------------------------------------------------------------------------------------------------
+
+# A glass half-space (z < 0) with a tilted diffuse + Phong wall inside it, a point light inside
+# too, and a directional light exactly along the wall (n.l = 0 on all of it: the terminator).
+# Every surface the light reaches is an infinite plane and nothing casts a shadow, so the image
+# is smooth in every parameter. Besides: a mesh whose every face repeats a vertex (zero area,
+# placed where the camera looks through the glass), and a triangle in the plane z = 0.5 whose
+# plane holds the middle row of the grazing camera's rays. The epsilon is given, so that all the
+# variants below (cameras, light positions) are one compiled program.
+_N_WALL = np.array([0, 0.3, 1.0]) / np.linalg.norm([0, 0.3, 1.0])
+_X0 = np.array([0.1, 0.2, -2.06])  # a point of the wall
+CAMERAS = {
+    "outside": ([0.3, 0.5, 4], [0, 0, 0], [0, 1, 0]),
+    # in the glass looking up at its surface, 14..64 degrees off the normal: total internal
+    # reflection beyond 41.8 degrees for eta 1.5 (14.5 for eta 4, none for eta 1)
+    "inside": ([0, 0, -0.5], [0.8, 0, 0.5], [0, 1, 0]),
+    # above the glass looking along it: with 7 rows the middle one is parallel to the surface
+    # (and lies in the triangle's plane); the rows below meet the glass at grazing incidence
+    "grazing": ([0, 0, 0.5], [-1, 0, 0.5], [0, 0, 1]),
+}
+POINT_LIGHTS = {
+    "mid": [0.4, 0.3, -1.2],
+    "near": (_X0 + 1e-3 * _N_WALL).tolist(),  # 1e-3 from the wall
+    "far": (_X0 + 1e3 * np.array([0, 1, -0.2]) / np.linalg.norm([0, 1, -0.2])).tolist(),  # 1e3 away, in the glass
+}
+VARIANTS = [("outside", "mid"), ("inside", "mid"), ("grazing", "mid"), ("outside", "near"), ("outside", "far")]
+GRID_PATHS = ["wall.rho", "wall.rho_s", "wall.p", "glass.eta", "glass.rho_r", "glass.rho_t", "lights[0].power",
+              "lights[1].irradiance", "ambient", "background"]
+
+
+def slab_doc(camera, light):
+    eye, look, up = CAMERAS[camera]
+    return {
+        "camera": {"eye": eye, "look_at": look, "up": up, "fov": 50, "width": 8, "height": 7},
+        "render": {"epsilon": 1e-4},
+        "background": [0.2, 0.3, 0.4],
+        "ambient": 0.1,
+        "materials": {"glass": {"rho_r": 0.8, "rho_t": 0.9, "eta": 1.5},
+                      "wall": {"rho": [0.8, 0.6, 0.4], "rho_s": 0.3, "p": 8}},
+        "shapes": [
+            {"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "glass"},
+            {"type": "plane", "point": [0, 0, -2], "normal": [0, 0.3, 1], "material": "wall"},
+            {"type": "mesh", "material": "wall",
+             "vertices": [[-0.4, -0.3, -1.5], [0.5, 0.2, -1.4], [0.1, 0.6, -1.6]],
+             "faces": [[0, 1, 1], [1, 0, 1], [2, 2, 0], [2, 2, 2]]},
+            {"type": "triangle", "vertices": [[-6, -0.5, 0.5], [-5, 0.5, 0.5], [-6, 0.5, 0.5]], "material": "wall"},
+        ],
+        "lights": [{"type": "point", "position": POINT_LIGHTS[light], "power": 30},
+                   {"type": "directional", "direction": [1, 0, 0], "irradiance": 2}],
+    }
+
+
+_WEIGHTS = np.random.default_rng(0).uniform(0.5, 1.5, (7, 8, 3))
+
+
+class Grid:
+    """The render of one variant as a scalar loss of the flat parameter vector, and the grid of
+    extreme parameter values: p x rho x rho_s x eta = 4 x 2 x 2 x 4 points."""
+
+    def __init__(self, camera, light, dt):
+        self.scene = scene = jaxrt.scene_from_dict(slab_doc(camera, light))
+        params = {k: jnp.asarray(v, dt) for k, v in jaxrt.parameters(scene).items() if k in GRID_PATHS}
+        _, self.unravel = ravel_pytree(params)
+        w = jnp.asarray(_WEIGHTS, dt)
+        unravel = self.unravel
+        self.loss = lambda th: jnp.sum(w * jaxrt.render(scene, unravel(th), spp=1, max_depth=1, branching="tree"))
+        points = []
+        for p, rho, rho_s, eta in itertools.product(P_GRID, [0.0, 1.0], [0.0, 1.0], ETA_GRID):
+            q = dict(params, **{"wall.p": jnp.asarray(p, dt), "glass.eta": jnp.asarray(eta, dt),
+                                "wall.rho": jnp.full(3, rho, dt), "wall.rho_s": jnp.full(3, rho_s, dt)})
+            points.append(ravel_pytree(q)[0])
+        self.points = jnp.stack(points)
+
+    def evaluate(self):
+        """Loss, gradient and forward-mode Jacobian at every grid point (vmapped, not jitted
+        here: the render's own jit is shared by every variant of the same structure)."""
+        val, g = jax.vmap(jax.value_and_grad(self.loss))(self.points)
+        return val, g, jax.vmap(jax.jacfwd(self.loss))(self.points)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("camera,light", VARIANTS, ids=[f"{c}-{l}" for c, l in VARIANTS])
+def test_render_grid_values_and_gradients_are_finite(camera, light, dtype):
+    with precision(dtype) as dt:
+        grid = Grid(camera, light, dt)
+        val, g, j = grid.evaluate()
+        assert finite(val), "a pixel is not finite"
+        assert finite(g), "a reverse-mode gradient is not finite"
+        assert finite(j), "a forward-mode gradient is not finite"
+        agree(g, j, rtol=1e-4 if dt == np.float32 else 1e-9)
+
+
+@pytest.mark.parametrize("camera,light", VARIANTS, ids=[f"{c}-{l}" for c, l in VARIANTS])
+def test_render_grid_matches_finite_differences(camera, light):
+    """Central differences in every parameter entry at every grid point, float64. The slab has no
+    edge, so the loss is smooth everywhere on the grid (no pixel of the inside camera lies within
+    a step of the critical angle)."""
+    grid = Grid(camera, light, np.float64)
+    _, g = jax.vmap(jax.value_and_grad(grid.loss))(grid.points)
+    pts = grid.points
+    h = 1e-6 * jnp.maximum(1.0, jnp.abs(pts))
+    eye = jnp.eye(pts.shape[1])
+    both = jax.vmap(jax.vmap(grid.loss))
+    fd = (both(pts[:, None] + h[:, None] * eye) - both(pts[:, None] - h[:, None] * eye)) / (2 * h)
+    err = np.asarray(jnp.abs(fd - g) / (1 + jnp.abs(g)))
+    names = {int(i): k for k, v in grid.unravel(jnp.arange(pts.shape[1], dtype=jnp.float64)).items()
+             for i in np.atleast_1d(np.asarray(v))}
+    bad = sorted({(int(a), names[int(b)]) for a, b in np.argwhere(err > 3e-6)})
+    assert not bad, f"(grid point, parameter) disagreeing with central differences: {bad[:10]}"
+
+
+@pytest.mark.parametrize("camera,light", [("outside", "mid"), ("inside", "mid"), ("outside", "far")])
+def test_render_grid_float32_gradients_match_float64(camera, light):
+    """The float32 default path computes the same gradients, to float32 accuracy. (Not the
+    grazing camera, whose parallel row dips by a rounding error in float32 and then meets the
+    glass far away, nor the light 1e-3 from the wall, whose grazing shadow rays start within
+    rounding of the wall in float32.)"""
+    with precision("float64") as dt:
+        _, g64, _ = Grid(camera, light, dt).evaluate()
+    with precision("float32") as dt:
+        _, g32, _ = Grid(camera, light, dt).evaluate()
+    g64, g32 = np.asarray(g64), np.asarray(g32, np.float64)
+    scale = np.abs(g64) + 1e-3 * np.abs(g64).max(axis=1, keepdims=True)
+    assert np.all(np.abs(g32 - g64) <= 2e-3 * scale)
+
+
+def test_zero_area_faces_and_in_plane_triangle_leave_the_image_alone():
+    """The same slab without the degenerate mesh and the edge-on triangle renders identically:
+    neither is ever hit (float32, where the rounding is coarsest)."""
+    with precision("float32"):
+        for camera in ("outside", "grazing"):
+            doc = slab_doc(camera, "mid")
+            with_them = jaxrt.render(jaxrt.scene_from_dict(doc), spp=1, max_depth=1, branching="tree")
+            doc["shapes"] = doc["shapes"][:2]
+            without = jaxrt.render(jaxrt.scene_from_dict(doc), spp=1, max_depth=1, branching="tree")
+            np.testing.assert_array_equal(with_them, without)
+
+
+# The bundled scene's kind of content (a mirror floor, a Phong sphere, a glass sphere, a point
+# and a directional light) scaled by 1e-3 and by 1e3: the default epsilon scales with it, and the
+# point light's power with the square of the scale, so loss and gradients must be the same.
+def scaled_doc(s):
+    return {
+        "camera": {"eye": [0, s, 4 * s], "look_at": [0, 0.5 * s, 0], "up": [0, 1, 0], "fov": 40, "width": 8, "height": 6},
+        "background": [0.05, 0.07, 0.1],
+        "ambient": 0.05,
+        "materials": {"floor": {"rho": 0.7, "rho_r": 0.2},
+                      "plastic": {"rho": [0.6, 0.1, 0.1], "rho_s": 0.5, "p": 40},
+                      "glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}},
+        "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                   {"type": "sphere", "center": [-0.6 * s, 0.5 * s, 0], "radius": 0.5 * s, "material": "plastic"},
+                   {"type": "sphere", "center": [0.6 * s, 0.5 * s, 0], "radius": 0.5 * s, "material": "glass"}],
+        "lights": [{"type": "point", "position": [2 * s, 4 * s, 3 * s], "power": 300 * s * s},
+                   {"type": "directional", "direction": [-1, 2, 1], "irradiance": [1, 0.95, 0.9]}],
+    }
+
+
+SCALED_PATHS = ["floor.rho", "floor.rho_r", "plastic.rho_s", "plastic.p", "glass.eta", "glass.rho_t",
+                "lights[0].power", "lights[1].irradiance", "ambient", "background"]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_scenes_scaled_by_1e3_either_way(dtype):
+    with precision(dtype) as dt:
+        out = {}
+        w = jnp.asarray(np.random.default_rng(2).uniform(0.5, 1.5, (6, 8, 3)), dt)
+        for s in (1e-3, 1e3):
+            scene = jaxrt.scene_from_dict(scaled_doc(s))
+            params = {k: jnp.asarray(v, dt) for k, v in jaxrt.parameters(scene).items() if k in SCALED_PATHS}
+            th, unravel = ravel_pytree(params)
+            loss = lambda th: jnp.sum(w * jaxrt.render(scene, unravel(th), spp=1, max_depth=1, branching="tree"))
+            (val, g), j = jax.jit(lambda th: (jax.value_and_grad(loss)(th), jax.jacfwd(loss)(th)))(th)
+            assert finite(val, g, j), s
+            agree(g[None], j[None], rtol=1e-4 if dt == np.float32 else 1e-9)
+            gd = unravel(g)
+            gd["lights[0].power"] = gd["lights[0].power"] * s * s  # d/dpower scales as 1/s^2
+            out[s] = (float(val), ravel_pytree(gd)[0])
+        tol = 2e-4 if dt == np.float32 else 1e-9
+        assert out[1e-3][0] == pytest.approx(out[1e3][0], rel=tol)
+        np.testing.assert_allclose(out[1e-3][1], out[1e3][1], rtol=tol, atol=tol * float(jnp.max(jnp.abs(out[1e3][1]))))
