@@ -90,7 +90,8 @@ def gradient_table(scene, args, dtype):
 
     def d_ref(eta, h):
         if (eta, h) not in refs:
-            refs[eta, h] = (np.asarray(ref_render(eta + h), np.float64) - np.asarray(ref_render(eta - h), np.float64)) / (2 * h)
+            hi, lo = (np.asarray(ref_render(eta + s), np.float64) for s in (h, -h))
+            refs[eta, h] = (hi - lo) / (2 * h)
         return refs[eta, h]
 
     rows = []
@@ -180,8 +181,8 @@ def fit_table(scene, args, dtype):
             eta, iters, final = newton(residual_and_jacobian, loss, start)
             wall = time.perf_counter() - t0
             ok = "yes" if abs(eta - ETA_TRUE) < 1e-5 else "no"
-            print(f"| {mode} | {start} | {eta:.9f} | {abs(eta - ETA_TRUE):.1e} | {ok} | {iters} | {count['jvp']} | {count['loss']} | "
-                  f"{final:.3g} | {wall:.1f} |", flush=True)
+            print(f"| {mode} | {start} | {eta:.9f} | {abs(eta - ETA_TRUE):.1e} | {ok} | {iters} | {count['jvp']} | "
+                  f"{count['loss']} | {final:.3g} | {wall:.1f} |", flush=True)
 
 
 def main():

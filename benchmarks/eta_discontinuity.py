@@ -2,7 +2,7 @@
 high-contrast edges across the pixels.
 
     python benchmarks/eta_discontinuity.py [--size 64x48] [--spp 64] [--eta 1.45] [--target-eta 1.5]
-                                           [--steps 1e-1,3e-2,1e-2,3e-3,1e-3,3e-4,1e-4] [--float32]
+                                           [--steps 1e-1,...,1e-8] [--float32]
 
 The scene (``glass_checker_doc``): a glass sphere (eta 1.5) in front of, and standing on, a
 checker of black and white quads under a point light (hard shadows) and a little ambient light;
@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 import jaxrt  # noqa: E402
 
-STEPS = "1e-1,3e-2,1e-2,3e-3,1e-3,3e-4,1e-4"
+STEPS = "1e-1,3e-2,1e-2,3e-3,1e-3,3e-4,1e-4,1e-5,1e-6,1e-7,1e-8"
 
 
 def glass_checker_doc(width=64, height=48, spp=64, tiles=8, size=4.0, seed=0):
@@ -88,17 +88,24 @@ def main(argv=None):
           f"{jnp.dtype(dt).name}, jax {jax.__version__}, {jax.devices()[0].platform}")
     print(f"loss L(eta) = sum (I(eta) - I({args.target_eta}))^2 at eta = {args.eta}: L = {value:.6g} "
           f"(first loss {t1 - t0:.1f} s, first grad {t2 - t1:.1f} s, compile included)")
-    print(f"AD: dL/deta = jax.grad = {g:.6g}")
+    # the edge-aware alternative (jaxrt._edge): the eta tangent is a central difference of the
+    # antialiased image at a step chosen from the pixel footprint
+    try:
+        edge = jax.jit(jax.grad(lambda eta: jnp.sum((jaxrt.render(scene, {"glass.eta": eta}, edge_grad="fd")
+                                                      - target) ** 2)))
+        g_edge = float(edge(eta))
+    except TypeError:  # a renderer without edge_grad
+        g_edge = float("nan")
+    print(f"AD: dL/deta = jax.grad = {g:.6g};  edge-aware, render(..., edge_grad='fd'): {g_edge:.6g}")
     print()
-    print("| step h | central difference (L(eta+h) - L(eta-h)) / 2h | AD - FD | relative error abs(AD - FD) / abs(FD) |")
-    print("|---|---|---|---|")
+    print("| step h | central difference FD = (L(eta+h) - L(eta-h)) / 2h | AD - FD | relative error of AD, "
+          "abs(AD - FD) / abs(FD) | relative error of edge_grad='fd' |")
+    print("|---|---|---|---|---|")
     for step in (float(s) for s in args.steps.split(",")):
         fd = (float(loss(eta + step)) - float(loss(eta - step))) / (2 * step)
         rel = abs(g - fd) / abs(fd) if fd != 0 else float("inf")
-        print(f"| {step:.0e} | {fd:.6g} | {g - fd:.4g} | {rel:.3g} |", flush=True)
-    # where AD alone is exact: a step that no sample edge-crossing falls in agrees to rounding
-    # (the loss is smooth between crossings), which the smallest steps show when the row's
-    # relative error is tiny; a step whose interval holds a crossing jumps instead.
+        rel_edge = abs(g_edge - fd) / abs(fd) if fd != 0 else float("inf")
+        print(f"| {step:.0e} | {fd:.6g} | {g - fd:.4g} | {rel:.3g} | {rel_edge:.3g} |", flush=True)
 
 
 if __name__ == "__main__":

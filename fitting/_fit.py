@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -62,6 +63,7 @@ class FitResult:
     n_residuals: int  # residual entries that count (unmasked, weight > 0)
     residual_images: list = field(repr=False, default_factory=list)  # sqrt(w) (render - target) per view
     history_values: list = field(repr=False, default_factory=list)  # values by path after each step
+    edge_grad: list = field(default_factory=list)  # paths differentiated as the pixel (see fit's edge_grad)
 
     @property
     def loss(self) -> float:
@@ -76,7 +78,7 @@ class FitResult:
             "elapsed_history": self.elapsed_history, "solver": self.solver, "result": self.result,
             "success": self.success, "warnings": self.warnings, "loss": self.loss, "cond": self.cond,
             "cond_scaled": self.cond_scaled, "covariance": self.covariance, "components": self.components,
-            "sigma": self.sigma, "n_residuals": self.n_residuals,
+            "sigma": self.sigma, "n_residuals": self.n_residuals, "edge_grad": self.edge_grad,
         }
 
 
@@ -201,11 +203,36 @@ def _driver(solver: str, rtol: float, atol: float, learning_rate: float, n: int,
 # ----------------------------------------------------------------------------- fit
 
 
+EDGE_GRAD = ("auto", "ad")
+POLISH_RTOL, POLISH_ATOL = 1e-3, 1e-6  # where the pixel-derivative phase of an "auto" fit hands over
+
+
+def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[str, ...]:
+    """What ``edge_grad="auto"`` differentiates as the pixel: the fitted ``eta`` paths of
+    materials that refract in some view (``rho_t`` non-zero or fitted), when the pixels are
+    antialiased (more than one sample per pixel in every view). With one sample per pixel the
+    pixel *is* the point sample: a difference would only count single samples jumping across
+    edges, and plain AD fits better (``fitting demo``: 9.6e-5 relative error of ``glass.eta``
+    with AD, 3.9e-4 with differences, at spp 1; 1.7e-6 with differences at spp 4)."""
+    if any((s.settings.spp if spp is None else int(spp)) <= 1 for s in scenes):
+        return ()
+    fitted = {c.base for c in comps}
+    out = []
+    for path in sorted(fitted):
+        if not path.endswith(".eta"):
+            continue
+        rho_t = path[: -len(".eta")] + ".rho_t"
+        if rho_t in fitted or any(np.any(np.asarray(s.params.get(rho_t, 0.0)) != 0) for s in scenes):
+            out.append(path)
+    return tuple(out)
+
+
 def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Optional[Mapping[str, Any]] = None,
         mask=None, weights=None, max_steps: int = 100, rtol: Optional[float] = None, atol: Optional[float] = None,
         spp: Optional[int] = None, max_depth: Optional[int] = None, noise_sigma: Optional[float] = None,
         callback: Optional[Callable[[Iteration], Any]] = None, bounds: Optional[Mapping[str, Any]] = None,
-        learning_rate: float = 0.05, render_options: Optional[Mapping[str, Any]] = None) -> FitResult:
+        learning_rate: float = 0.05, render_options: Optional[Mapping[str, Any]] = None,
+        edge_grad: str = "auto") -> FitResult:
     """Recover the parameters ``params`` of ``scene`` from ``targets``.
 
     ``scene``: a :class:`jaxrt.Scene`, or a list of scenes that share materials (several views:
@@ -227,10 +254,67 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     ``noise_sigma``: the known noise standard deviation of the (weighted) residuals; default:
     estimated as ``RSS / (n - k)``. ``callback(Iteration)`` runs after every step.
 
+    ``edge_grad``: the derivative in ``eta``. ``"auto"`` (default): every fitted ``eta`` of a
+    material that refracts (``rho_t`` non-zero or fitted) is differentiated as the pixel, not the
+    point sample (``jaxrt.render(..., edge_grad=...)``: a central difference of the antialiased
+    image with common samples, so the motion of edges seen through the glass is in the Jacobian;
+    plain AD misses it and stops at false stationary points) when the render has more than one
+    sample per pixel; other parameters, and ``eta`` of a material that only reflects (Fresnel
+    weights, smooth), keep exact AD (:func:`edge_paths`). The solve then runs in two phases: with
+    the pixel's derivative (that of the antialiased loss, which sees the edges move: it leads into
+    the right basin from far starts), then, from its result, with plain AD, which is the exact
+    derivative of the sampled loss between sample crossings and so converges quickly there
+    (the pixel's derivative alone crawls the last 1e-4: near the optimum it is larger than the
+    slope of the sampled loss). The first phase stops at ``rtol`` 1e-3 (its derivative resolves
+    ``eta`` to about its difference step), the second at ``rtol``; each takes at most ``max_steps``
+    steps; the result with the lower loss is returned, with both phases' history (on the scene of
+    tests/test_edge_gradients.py, from starts 1.1 to 2.5: the truth to 1e-10 in 15 to 38 steps,
+    where plain AD stops 0.5 to 1.0 away from 3 of 5 starts). ``"ad"``: plain AD for every parameter.
+
     Raises :class:`FitError` (a ``ValueError`` with a one-line message) on bad input, including
     a parameter that no pixel depends on at the start. Ctrl-C during the iterations stops them
     and returns the best result so far (``result == "interrupted"``).
     """
+    kw = dict(solver=solver, mask=mask, weights=weights, spp=spp, max_depth=max_depth,
+              noise_sigma=noise_sigma, bounds=bounds, learning_rate=learning_rate, render_options=render_options)
+    t0 = time.perf_counter()
+    # the first phase only has to reach the basin: its derivative resolves eta to about its
+    # difference step (1e-2 at spp 4), so it stops at a looser tolerance (POLISH_RTOL)
+    loose = dict(rtol=rtol, atol=atol) if edge_grad != "auto" else dict(
+        rtol=max(POLISH_RTOL, rtol or 0.0), atol=max(POLISH_ATOL, atol or 0.0))
+    first = _fit_once(scene, targets, params, init=init, max_steps=max_steps, callback=callback,
+                      edge_grad=edge_grad, **kw, **loose)
+    if not first.edge_grad or first.result == "interrupted":
+        return first
+    offset = first.steps
+
+    def shifted(it):
+        if callback is not None:
+            callback(it._replace(step=it.step + offset, elapsed=it.elapsed + first.wall_time_s))
+
+    second = _fit_once(scene, targets, params, init=first.recovered, max_steps=max_steps, callback=shifted,
+                       edge_grad="ad", rtol=rtol, atol=atol, **kw)
+    if second.loss > first.loss:  # the polish found nothing lower: keep the first phase's answer
+        first.warnings.append("the plain-AD polish did not lower the loss; kept the result of the pixel derivative")
+        first.wall_time_s = time.perf_counter() - t0
+        return first
+    out = dataclasses.replace(second, initial=first.initial, edge_grad=first.edge_grad)
+    out.loss_history = first.loss_history + second.loss_history[1:]
+    out.grad_norm_history = first.grad_norm_history + second.grad_norm_history[1:]
+    out.step_size_history = first.step_size_history + second.step_size_history[1:]
+    out.elapsed_history = first.elapsed_history + [e + first.wall_time_s for e in second.elapsed_history[1:]]
+    out.history_values = first.history_values + second.history_values[1:]
+    out.steps = first.steps + second.steps
+    out.wall_time_s = time.perf_counter() - t0
+    return out
+
+
+def _fit_once(scene, targets, params: Sequence[str], *, solver: str, init: Optional[Mapping[str, Any]],
+              mask, weights, max_steps: int, rtol: Optional[float], atol: Optional[float], spp: Optional[int],
+              max_depth: Optional[int], noise_sigma: Optional[float], callback: Optional[Callable[[Iteration], Any]],
+              bounds: Optional[Mapping[str, Any]], learning_rate: float, render_options: Optional[Mapping[str, Any]],
+              edge_grad: str) -> FitResult:
+    """:func:`fit` with one derivative throughout (``edge_grad``: ``"auto"``, ``"ad"``)."""
     t0 = time.perf_counter()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
@@ -262,6 +346,12 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     if unknown:
         raise FitError(f"render_options: unknown option(s) {', '.join(sorted(unknown))}")
     render_kw.update(spp=spp, max_depth=max_depth)
+    if edge_grad not in EDGE_GRAD:
+        raise FitError(f"edge_grad must be one of {', '.join(EDGE_GRAD)}, got {edge_grad!r}")
+    if edge_grad == "auto":
+        paths = edge_paths(scenes, comps, spp)
+        if paths:
+            render_kw["edge_grad"] = paths
     try:
         problem = Problem(scenes, comps, tgts, sqrtws, render_kw)
         ev0 = problem.evaluate(x0)
@@ -331,6 +421,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
         cond=unc.cond, cond_scaled=unc.cond_scaled, covariance=unc.covariance, components=[c.name for c in comps],
         sigma=unc.sigma, n_residuals=problem.n_used,
         residual_images=problem.images(ev) if ev is not None else [], history_values=hist["values"],
+        edge_grad=list(render_kw.get("edge_grad", ())),
     )
 
 

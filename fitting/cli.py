@@ -108,6 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--rtol", type=float, help="relative tolerance of the termination test")
     f.add_argument("--atol", type=float, help="absolute tolerance of the termination test")
     f.add_argument("--learning-rate", type=float, default=0.05, help="Adam's learning rate (default 0.05)")
+    f.add_argument("--edge-grad", default="auto", choices=("auto", "ad"),
+                   help="derivative in eta: auto (default) differentiates the antialiased pixel for a refracting "
+                        "material's eta, so edges seen through glass move; ad: plain AD of the point samples")
     f.add_argument("--x32", action="store_true", help="compute in float32 (default float64)")
     f.add_argument("-q", "--quiet", action="store_true", help="no per-iteration lines")
     f.add_argument("-o", "--output", required=True, metavar="RESULT.json", help="result file (.json)")
@@ -167,7 +170,7 @@ def fit_command(args) -> int:
                      mask=True if args.mask else None, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
                      spp=args.spp, max_depth=args.max_depth, noise_sigma=args.noise_sigma,
                      callback=None if args.quiet else print_iteration, bounds=bounds or None,
-                     learning_rate=args.learning_rate)
+                     learning_rate=args.learning_rate, edge_grad=args.edge_grad)
     except FitError as e:
         return _fail(str(e))
     print(table(result))

@@ -6,8 +6,10 @@ mirroring floor) is rendered at a reduced size, then ``plastic.rho``, ``plastic.
 
 About ``glass.eta``: through the glass one sees the floor's shadow edges and the horizon, and
 these edges move with ``eta``. The renderer's derivatives are those of point samples, which
-miss edge motion, so the fit of ``eta`` can stop a little short of the truth (with spp 1 about
-1e-4 relative); the standard error, estimated from the residuals, accounts for the mismatch.
+miss edge motion, so at spp 1 (the default: one sample per pixel, where the pixel is the point
+sample) the fit of ``eta`` stops a little short of the truth (about 1e-4 relative). With
+``--spp 4`` the fit differentiates ``eta`` as the antialiased pixel (``fit(..., edge_grad="auto")``)
+and recovers it to about 2e-6, in about twice the time.
 """
 
 from __future__ import annotations
@@ -69,8 +71,11 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 1, solver
     se = result.stderr["glass.eta"]
     if errs["glass.eta"] > 1e-6:
         within = "within" if se is not None and eta_off <= 3 * se else "outside"
-        printer(f"note: glass.eta is {eta_off:.2g} off ({within} 3 standard errors): point-sample derivatives miss "
-                "the shadow edges and the horizon that move through the glass with eta (--spp 4 reduces it)")
+        how = ("the eta derivative was that of the antialiased pixels (edge_grad), whose sampling error remains"
+               if result.edge_grad else
+               "with one sample per pixel the eta derivative is that of point samples, which misses the shadow edges "
+               "and the horizon moving through the glass (--spp 4 uses the pixel's derivative: about 2e-6)")
+        printer(f"note: glass.eta is {eta_off:.2g} off ({within} 3 standard errors): {how}")
     printer(f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps; fit {result.wall_time_s:.1f} s, "
             f"total {time.perf_counter() - t0:.1f} s")
     for w in result.warnings:

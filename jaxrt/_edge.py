@@ -3,31 +3,47 @@
 Changing ``eta`` slides everything seen through glass: tile borders, silhouettes, shadow edges
 and the total-internal-reflection boundary cross pixels. Automatic differentiation of point
 samples sees only the smooth part (how each sample's radiance changes while it keeps hitting
-the same thing) and misses every crossing, so it underestimates the derivative of the pixel
-value, the mean over the pixel's area, often by a factor of 5 to 20 (the edge term).
+the same surface) and misses every crossing, which is most of the derivative of a pixel value
+(the mean over the pixel's area): on a glass sphere over a checker (tests/test_edge_gradients.py)
+plain AD gives 2% to 8% of the slope of the loss, sometimes with the wrong sign, and a fit of
+``eta`` stops at false stationary points.
 
-Here the derivative of the rendered image in the chosen parameters (by default every
-material's ``eta``) is the central difference of the *antialiased* image with common sample
-positions (same sampler, same seed, same compiled program)::
+With ``render(..., edge_grad="fd")`` the derivative of the image in every material's ``eta`` is
+the central difference of the *antialiased* image with common sample positions (the same
+sampler, seed and compiled program at both points)::
 
-    dI/deta ~ (render(eta + h) - render(eta - h)) / (2 h)
+    dI/deta = (render(eta + h) - render(eta - h)) / (2 h)
 
-with ``h`` chosen from the pixel footprint: large enough that the edges cross many samples of
-each pixel (so the difference measures the antialiased pixel, not the jumps of single
-samples), small enough for the curvature (:func:`auto_step`). The other parameters keep their
-exact forward-mode AD tangent. Both sit behind one :func:`jax.custom_jvp` whose tangent is
-linear in the input tangents, so reverse mode works by transposition: ``jax.grad``,
-``jax.vjp``, ``jax.jvp``, ``jax.jacfwd`` and ``jax.linearize`` all work and agree.
+and the other parameters keep their exact AD tangent. Both sit behind one
+:func:`jax.custom_jvp` whose tangent, ``D * t_eta + (AD tangent of the rest)``, is linear in the
+input tangents, so reverse mode works by transposition: ``jax.jvp``, ``jax.jacfwd``,
+``jax.linearize``, ``jax.grad`` and ``jax.vjp`` all work and agree, eagerly and under ``jax.jit``.
 
-Cost: two extra renders per scalar differenced parameter whose tangent is not a symbolic zero
-(parameters not being differentiated cost nothing), instead of the AD tangent of that
-parameter; where only differenced parameters are differentiated no AD program runs at all.
+The step comes from the pixel footprint (:func:`auto_step`): through a refracting shape that
+spans ``R`` pixels, the picture moves by about ``R`` pixels per unit of ``eta``. The step moves the
+edges by ``min(2 / sqrt(spp), 0.35)`` pixels each way: two sample spacings where there are enough
+samples (so the difference counts many crossing samples, not the jumps of single ones), but no
+more than about a third of a pixel (beyond that the loss's own curvature, pixels changing as
+edges enter and leave them, biases it). Measured on that scene at 64x48 and 160x120, spp 4 to
+64, against the difference of a 256-spp render: the error is smallest near this step and grows
+at half and twice it (benchmarks/bench_edge.py).
+
+Why differences rather than edge sampling, reparameterization or smoothed visibility: ``eta``
+is one scalar per material, so a difference costs two renders per differentiated ``eta`` (no
+more than an AD tangent costs, and no AD program at all where only ``eta`` is differentiated),
+needs no change to the geometry, intersection or integrator, and catches every kind of
+discontinuity at once (tile borders, silhouettes, shadows, the TIR boundary, and the branch
+choices of ``branching="sample"``); the alternatives would each need a rework of every
+primitive's intersection and of the specular chain. Its error is the sampling error of the
+difference: a few percent at spp 16 to 64, more at spp 4 on small images (see the benchmark).
+
+Parameters not being differentiated cost nothing (their tangents are symbolic zeros).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable, Iterable, Mapping, Optional, Union
+from typing import Callable, Iterable, Mapping, Union
 
 import jax
 import jax.numpy as jnp
@@ -108,12 +124,14 @@ def footprint(scene, material: str) -> float:
         spheres = []
         if g.spheres is not None:
             sel = np.asarray(g.spheres.material) == m
-            spheres += list(zip(np.asarray(g.spheres.center, np.float64)[sel], np.asarray(g.spheres.radius, np.float64)[sel]))
+            centers, radii = np.asarray(g.spheres.center, np.float64), np.asarray(g.spheres.radius, np.float64)
+            spheres += list(zip(centers[sel], radii[sel]))
         if g.patches is not None:
             sel = np.asarray(g.patches.material) == m
             if sel.any():
                 v0, e1, e2 = (np.asarray(a, np.float64)[sel] for a in (g.patches.v0, g.patches.e1, g.patches.e2))
-                pts = np.concatenate([v0, v0 + e1, v0 + e2, v0 + e1 + e2])  # quads' fourth corner (a bound for triangles)
+                # with the quads' fourth corner (for triangles a bound)
+                pts = np.concatenate([v0, v0 + e1, v0 + e2, v0 + e1 + e2])
                 lo, hi = pts.min(0), pts.max(0)
                 spheres.append(((lo + hi) / 2, np.linalg.norm(hi - lo) / 2))
         if g.planes is not None and bool(np.any(np.asarray(g.planes.material) == m)):
@@ -129,21 +147,22 @@ def footprint(scene, material: str) -> float:
     return float(min(max(best, 1.0), whole))
 
 
-# The step in units of the pixel footprint 1 / R (benchmarks/bench_edge.py measures it): the edges
-# move by STEP_SAMPLES sample spacings (1 / sqrt(spp) pixels) over +-h, but never more than
-# MAX_PIXELS pixels, where the curvature of the loss (pixels changing as edges enter and leave
-# them) starts to bias the difference.
+# The step, in pixels that the edges seen through the shape move each way (the benchmark measures
+# it): STEP_SAMPLES sample spacings (1 / sqrt(spp) pixels), but at most MAX_PIXELS.
 STEP_SAMPLES = 2.0
 MAX_PIXELS = 0.35
 
 
 def auto_step(scene, spp: int, path: str) -> float:
     """The central-difference step for ``path`` (a material's ``eta``) at ``spp`` samples per pixel:
-    ``h = min(STEP_SAMPLES / sqrt(spp), MAX_PIXELS) / footprint``, so edges seen through the
-    material cross about ``STEP_SAMPLES`` sample spacings of each pixel within ``+-h``, and move no
-    more than ``MAX_PIXELS`` pixels."""
+    ``h = min(STEP_SAMPLES / sqrt(spp), MAX_PIXELS) / footprint``, which moves the edges seen
+    through the material by ``STEP_SAMPLES`` sample spacings each way, and never more than
+    ``MAX_PIXELS`` pixels."""
     material = path[: -len(".eta")] if path.endswith(".eta") else path
-    r = footprint(scene, material) if material in scene.materials else float(max(scene.camera.width, scene.camera.height))
+    if material in scene.materials:
+        r = footprint(scene, material)
+    else:
+        r = float(max(scene.camera.width, scene.camera.height))
     return min(STEP_SAMPLES / math.sqrt(max(int(spp), 1)), MAX_PIXELS) / r
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from . import _lights, _shading
 from ._math import dot, normalize, uniform_at
 from ._optics import fresnel_exact, fresnel_schlick, refract
-from .geometry import MISS, closest_hit, occluded, surface
+from .geometry import MISS, SEARCH, closest_hit, occluded, surface
 
 BRANCHING = ("tree", "wavefront", "sample")
 
@@ -201,6 +201,12 @@ def _next_level(plan: Plan, children, key, offset):
     return _sample_branch(children, key, offset), zero
 
 
+# Rematerialization keeps the searches' results (hit kind, index, t; shadow-ray blocked flags:
+# a few bytes per ray) and recomputes only the differentiable rebuild and shading: the search,
+# most of a level's cost in a scene of many shapes, is not repeated in the backward pass.
+_KEEP_SEARCH = jax.checkpoint_policies.save_only_these_names(SEARCH)
+
+
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits.
 
@@ -218,7 +224,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     def level(rays, radiance, depth, key, last, first=False):
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
                                                 plan.max_depth if last else 0, k)
-        contrib, children = jax.checkpoint(body)(scene, mats, params, rays, eps, jax.random.fold_in(key, depth))
+        contrib, children = jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, rays, eps, jax.random.fold_in(key, depth))
         radiance = radiance.at[rays.sample].add(contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)

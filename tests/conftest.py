@@ -19,9 +19,7 @@ def default_scene_path():
 # stopped: marked `wip` (deselected by default, see pyproject.toml; run them with `-m wip`).
 # Each entry is removed by the session that closes its issue.
 WIP = {
-    "test_stability.py": "issue 3: stability grid, being finished",
     "test_bench.py": "issue 6: jaxrt bench tests, being finished",
-    "test_edge_gradients.py": "issue 7: edge-aware eta derivative, being finished",
 }
 WIP_NOTEBOOKS = ("03_", "04_", "05_")  # issue 8: notebooks being finished
 

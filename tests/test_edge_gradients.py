@@ -97,9 +97,9 @@ def test_the_step_comes_from_the_pixel_footprint(scene):
 # ------------------------------------------------------------------ spp 4: AD modes and the fit
 
 
-def test_the_image_is_the_same_and_every_ad_mode_agrees(scene):
-    """Only eta is differentiated: every mode runs the compiled primal program (no AD program) and
-    gives exactly the central difference of the image."""
+def test_the_image_is_the_same_and_the_derivative_is_the_difference_in_both_modes(scene):
+    """Only eta is differentiated: jvp, grad and vjp run the compiled primal program three times
+    (no AD program) and give exactly the central difference of the image."""
     kw = dict(spp=4)
     eta = _a(1.45)
     h = _edge.auto_step(scene, 4, "glass.eta")
@@ -113,16 +113,15 @@ def test_the_image_is_the_same_and_every_ad_mode_agrees(scene):
     y, t = jax.jvp(f, (eta,), (_a(2.0),))
     np.testing.assert_array_equal(y, image)
     np.testing.assert_allclose(t, 2.0 * want, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(jax.jacfwd(f)(eta), want, rtol=1e-12, atol=1e-12)
-    y, lin = jax.linearize(f, eta)
-    np.testing.assert_allclose(lin(_a(-0.5)), -0.5 * want, rtol=1e-12, atol=1e-12)
     w = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, image.shape))
     g = jax.grad(lambda e: jnp.sum(w * f(e)))(eta)
     np.testing.assert_allclose(g, jnp.sum(w * want), rtol=1e-12)
     _, pullback = jax.vjp(f, eta)
     np.testing.assert_allclose(pullback(w)[0], g, rtol=1e-12)
     # the dropped weight has a zero tangent; edge_step overrides the step
-    _, (t_img, t_info) = jax.jvp(lambda e: _render(scene, e, edge_grad="fd", return_info=True, **kw), (eta,), (_a(1.0),))
+    with_info = lambda e: _render(scene, e, edge_grad="fd", return_info=True, **kw)
+    _, (t_img, t_info) = jax.jvp(with_info, (eta,), (_a(1.0),))
+    np.testing.assert_allclose(t_img, want, rtol=1e-12, atol=1e-12)
     assert float(t_info["dropped_weight"]) == 0.0
     _, t2 = jax.jvp(lambda e: _render(scene, e, edge_grad={"glass.eta"}, edge_step=2 * h, **kw), (eta,), (_a(1.0),))
     np.testing.assert_allclose(t2, (_render(scene, eta + 2 * h, **kw) - _render(scene, eta - 2 * h, **kw)) / (4 * h),
@@ -166,11 +165,11 @@ def _newton(residual_and_jacobian, loss, x, lo=1.01, hi=3.0, max_iter=40, xtol=1
     return x
 
 
-@pytest.mark.parametrize("start", [1.1, 2.5])
+@pytest.mark.parametrize("start", [1.1, 1.3, 1.6, 2.0, 2.5])
 def test_a_fit_of_eta_from_far_starts_finds_the_truth(scene, start):
     """Clean target (same spp and seed): the fit with the edge-aware derivative reaches the true
-    eta to 1e-5 from both ends of the range (benchmarks/bench_edge.py: from 1.1, 1.3, 1.6, 2.0, 2.5;
-    with plain AD 4 of those 5 stop at false stationary points 0.46 to 1.0 away)."""
+    eta to 1e-5 from both ends of the range (benchmarks/bench_edge.py: with plain AD 4 of those
+    5 starts stop at false stationary points 0.46 to 1.0 away)."""
     kw = dict(spp=4)
     target = np.asarray(_render(scene, _a(ETA_TRUE), **kw))
 
@@ -185,9 +184,10 @@ def test_a_fit_of_eta_from_far_starts_finds_the_truth(scene, start):
     assert abs(eta - ETA_TRUE) < 1e-5, f"stopped at {eta} from {start}"
 
 
-def test_eta_and_smooth_parameters_together_in_every_mode(scene):
+def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(scene):
     """eta by difference, ``ambient`` (which enters affinely, so its exact derivative is a unit
-    difference) by AD, in one jit-compiled program: jvp, jacfwd, linearize, grad and vjp agree."""
+    difference) by AD, in one jit-compiled program: jvp, linearize, vjp, jacfwd and grad agree
+    with each other and with the differences, for eta alone and for both together."""
     kw = dict(spp=4)
     h = _edge.auto_step(scene, 4, "glass.eta")
     img = lambda th: jaxrt.render(scene, {"glass.eta": th[0], "ambient": th[1]}, edge_grad="fd", **kw)
@@ -198,21 +198,26 @@ def test_eta_and_smooth_parameters_together_in_every_mode(scene):
 
     @jax.jit
     def modes(th):
-        loss = lambda th: jnp.sum(w * img(th))
         _, jt = jax.jvp(img, (th,), (t,))
         _, lin = jax.linearize(img, th)
         _, pullback = jax.vjp(img, th)
+        g = jax.grad(lambda th: jnp.sum(w * img(th)))(th)
+        # eta alone: the other parameters' tangents are symbolic zeros, no AD program is traced
+        f = lambda e: jaxrt.render(scene, {"glass.eta": e, "ambient": th[1]}, edge_grad="fd", **kw)
+        _, lin_eta = jax.linearize(f, th[0])
         want = jnp.stack([(plain(th.at[0].add(h)) - plain(th.at[0].add(-h))) / (2 * h),
                           plain(th.at[1].add(1.0)) - plain(th)], -1)
-        return jt, lin(t), jax.jacfwd(img)(th), jax.grad(loss)(th), pullback(w)[0], want
+        return jt, lin(t), jax.jacfwd(img)(th), g, pullback(w)[0], jax.jacfwd(f)(th[0]), lin_eta(t[0]), want
 
-    jt, lt, jac, g, vjp, want = modes(th)
+    jt, lt, jac, g, vjp, jac_eta, lt_eta, want = modes(th)
     assert float(jnp.max(jnp.abs(want[..., 1]))) > 0.01  # the image depends on the ambient term
     np.testing.assert_allclose(jac, want, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(jt, want @ t, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(lt, jt, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(g, jnp.einsum("hwc,hwcn->n", w, want), rtol=1e-9)
     np.testing.assert_allclose(vjp, g, rtol=1e-12)
+    np.testing.assert_allclose(jac_eta, want[..., 0], rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(lt_eta, t[0] * want[..., 0], rtol=1e-9, atol=1e-10)
 
 
 # ---------------------------------------------------- spp 64: against a 256-spp finite difference
@@ -228,15 +233,48 @@ def test_the_eta_derivative_matches_a_256_spp_difference_where_plain_ad_does_not
     h = _edge.auto_step(scene, 64, "glass.eta")
     assert 2 * h * _edge.footprint(scene, "glass") * 16 > 4  # the reference crosses many samples
     target = _render(scene, _a(ETA_TRUE), **kw)
-    loss = lambda e, mode: jnp.sum((_render(scene, e, edge_grad=mode, **kw) - target) ** 2)
-    g_edge = float(jax.grad(loss)(eta, "fd"))
     image = _render(scene, eta, **kw)
+
+    def slope(**mode):  # forward mode: one AD program (reverse mode would compile two)
+        _, d = jax.jvp(lambda e: _render(scene, e, **mode, **kw), (eta,), (_a(1.0),))
+        return float(jnp.sum(2 * (image - target) * d))
+
+    g_edge = slope(edge_grad="fd")
     d_ref = sum(_render(scene, eta + h, seed=s, **kw) - _render(scene, eta - h, seed=s, **kw)
                 for s in (1, 2, 3, 4)) / (4 * 2 * h)
     g_ref = float(jnp.sum(2 * (image - target) * d_ref))
-    g_ad = float(jax.grad(loss)(eta, "ad"))
+    g_ad = slope(edge_grad="ad")
     assert abs(g_edge / g_ref - 1) < 0.05, (g_edge, g_ref)
     assert abs(g_ad / g_ref - 1) > 0.5, (g_ad, g_ref)  # the point samples miss the edges
-    # plain AD is still there and unchanged
-    g_default = float(jax.grad(lambda e: jnp.sum((_render(scene, e, **kw) - target) ** 2))(eta))
-    assert g_default == g_ad
+    assert slope() == g_ad  # plain AD is still the default, unchanged
+
+
+@pytest.mark.parametrize("start", [1.1, 1.3, 1.6, 2.0, 2.5])
+def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
+    """``fitting.fit`` (Levenberg-Marquardt) differentiates a refracting material's eta as the
+    pixel by default at spp > 1, then polishes with plain AD, and recovers it to 1e-8."""
+    import fitting
+
+    target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
+    res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4)
+    assert res.edge_grad == ["glass.eta"] and res.success, res.result
+    assert abs(res.recovered["glass.eta"] - ETA_TRUE) < 1e-8, res.recovered
+    assert res.steps == len(res.loss_history) - 1 and res.loss == min(res.loss_history)
+
+
+def test_fitting_fit_with_plain_ad_stops_at_false_stationary_points(scene):
+    """The same fits forced to plain AD: from 2.0 and 2.5 they stop far from the truth (so the
+    test above can fail); with one sample per pixel ``"auto"`` keeps plain AD (the pixel is the
+    point sample)."""
+    import fitting
+
+    target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
+    for start in (2.0, 2.5):
+        plain = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4, edge_grad="ad")
+        assert plain.edge_grad == []
+        assert abs(plain.recovered["glass.eta"] - ETA_TRUE) > 0.1, plain.recovered
+    one = fitting.fit(scene, np.asarray(_render(scene, _a(ETA_TRUE), spp=1)), ["glass.eta"],
+                      init={"glass.eta": 1.45}, spp=1, max_steps=2)
+    assert one.edge_grad == []
+    with pytest.raises(fitting.FitError, match="edge_grad must be one of"):
+        fitting.fit(scene, target, ["glass.eta"], spp=4, edge_grad="fd")

@@ -348,3 +348,22 @@ def test_render_check_grads_in_eta_through_a_glass_sphere():
     assert float(jnp.max(jnp.abs(t))) > 0.05
     for eta in (1.0, 1.2, 1.5, 4.0):
         check_grads(f, (_a(eta),), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_render_traced_first_then_called_eagerly():
+    """Regression: the scene's device copy, made by its first render, was cached as a tracer when
+    that first render ran under an outer ``jax.jit`` (or ``grad``), and every later render of the
+    scene failed with ``UnexpectedTracerError`` (fixed in ``_render._on_device``)."""
+    doc = {
+        "camera": {"eye": [0, 0, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 40, "width": 6, "height": 4},
+        "ambient": 0.1,
+        "materials": {"m": {"rho": [0.2, 0.5, 0.8]}},
+        "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 0.8, "material": "m"}],
+    }
+    scene = jaxrt.scene_from_dict(doc)
+    loss = lambda ka: jnp.sum(jaxrt.render(scene, {"ambient": ka}, max_depth=0))
+    g = jax.jit(jax.grad(loss))(_a(0.1, 0.1, 0.1))
+    img = jaxrt.render(scene, {"ambient": _a(0.1, 0.1, 0.1)}, max_depth=0)  # eagerly, afterwards
+    # the image is (rho / pi) k_a on the sphere and 0 elsewhere: linear in k_a per channel
+    np.testing.assert_allclose(g, jnp.sum(img, axis=(0, 1)) / 0.1, rtol=1e-12)
+    assert float(jnp.min(g)) > 0

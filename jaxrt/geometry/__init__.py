@@ -11,6 +11,7 @@ from typing import NamedTuple, Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
 from .._math import dot
@@ -20,6 +21,7 @@ from ._plane import Planes
 from ._sphere import Spheres
 
 MISS, SPHERE, PLANE, PATCH = 0, 1, 2, 3
+SEARCH = "jaxrt.search"  # the name of every intersection search's (non-differentiated) result
 
 
 class Geometry(eqx.Module):
@@ -72,7 +74,9 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
         tt, i = _patch.search(geom.patches, o, d, tmin, accel)
         better = tt < t
         t, kind, index = jnp.where(better, tt, t), jnp.where(better, PATCH, kind), jnp.where(better, i, index)
-    return Hit(kind, index.astype(jnp.int32), far & (kind == SPHERE), t)
+    # named, so a checkpointed level keeps the search's result for its backward pass instead of
+    # searching again (``SEARCH``; ``jaxrt._integrator``)
+    return Hit(*checkpoint_name((kind, index.astype(jnp.int32), far & (kind == SPHERE), t), SEARCH))
 
 
 def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Array, " N"]:
@@ -86,7 +90,7 @@ def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Arr
     blocked = _patch.occluded(geom.patches, o, d, tmin, tmax, accel)  # any hit: stops at the first blocker
     if geom.spheres is not None or geom.planes is not None:
         blocked = blocked | (closest_hit(Geometry(geom.spheres, geom.planes, None), o, d, tmin).t < tmax)
-    return blocked
+    return checkpoint_name(blocked, SEARCH)
 
 
 def _probe(x, n):

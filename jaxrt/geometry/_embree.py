@@ -117,6 +117,7 @@ class _Mesh:
             prim.append(k)
         verts = (np.concatenate(tri) - self.center).reshape(-1, 3).astype(np.float32)
         self.prim = np.concatenate(prim).astype(np.int32)
+        self.split = bool(quad.any())
         self.scene = rtcore_scene.EmbreeScene()
         self._mesh = TriangleMesh(scene=self.scene, vertices=verts,
                                   indices=np.arange(len(verts), dtype=np.int32).reshape(-1, 3))
@@ -126,17 +127,23 @@ class _Mesh:
         """Patch of each (masked) ray's first hit in ``[tmin, tmax]`` by Embree (float32), -1 for
         none. ``tmin``, ``tmax``: scalars or per ray."""
         n = len(o)
-        tmin = np.broadcast_to(tmin, (n,))
-        tmax = np.broadcast_to(tmax, (n,))
         rows = None if mask is None or mask.all() else np.flatnonzero(mask)
         if rows is not None:
-            o, d, tmin, tmax = o[rows], d[rows], tmin[rows], tmax[rows]
-        org = (o - self.center.astype(o.dtype)) + tmin[:, None] * d
-        span = np.clip(np.nan_to_num(tmax - tmin, nan=0.0, posinf=FAR), 0.0, FAR)
+            o, d = o[rows], d[rows]
+            tmin, tmax = (x if x.ndim == 0 else x[rows] for x in (tmin, tmax))
+        org = o - self.center.astype(o.dtype)
+        if tmin.ndim or tmin != 0:
+            org += np.asarray(tmin)[..., None] * d
+        span = None  # embreex's default: no limit
+        if tmax.ndim or np.isfinite(tmax):
+            span = np.empty(len(o), np.float32)  # writable: embreex asks for that
+            span[:] = np.clip(np.nan_to_num(tmax - tmin, nan=0.0, posinf=FAR), 0.0, FAR)
         with self.lock:
             ids = self.scene.run(np.ascontiguousarray(org, np.float32), np.ascontiguousarray(d, np.float32),
-                                 dists=np.ascontiguousarray(span, np.float32))
-        ids = np.where(ids >= 0, self.prim[np.maximum(ids, 0)], -1).astype(np.int32)
+                                 dists=span)
+        if self.split:  # quads: Embree's triangle -> patch
+            ids = np.where(ids >= 0, self.prim[np.maximum(ids, 0)], -1)
+        ids = ids.astype(np.int32, copy=False)
         if rows is None:
             return ids
         out = np.full(n, -1, np.int32)
