@@ -227,6 +227,19 @@ def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[
     return tuple(out)
 
 
+def _auto_paths(scene, params, bounds, spp) -> tuple[str, ...]:
+    """:func:`edge_paths` from :func:`fit`'s raw arguments; () where they are bad (the fit then
+    reports that itself)."""
+    try:
+        scenes = as_list(scene, "scene")
+        if not all(isinstance(s, jaxrt.Scene) for s in scenes):
+            return ()
+        names = list(params) if not isinstance(params, str) else [params]
+        return edge_paths(scenes, _params.components(names, scenes[0].params, bounds), spp)
+    except (FitError, ValueError, TypeError, KeyError):
+        return ()
+
+
 def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Optional[Mapping[str, Any]] = None,
         mask=None, weights=None, max_steps: int = 100, rtol: Optional[float] = None, atol: Optional[float] = None,
         spp: Optional[int] = None, max_depth: Optional[int] = None, noise_sigma: Optional[float] = None,
@@ -280,8 +293,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     t0 = time.perf_counter()
     # the first phase only has to reach the basin: its derivative resolves eta to about its
     # difference step (1e-2 at spp 4), so it stops at a looser tolerance (POLISH_RTOL)
-    loose = dict(rtol=rtol, atol=atol) if edge_grad != "auto" else dict(
-        rtol=max(POLISH_RTOL, rtol or 0.0), atol=max(POLISH_ATOL, atol or 0.0))
+    loose = dict(rtol=rtol, atol=atol)
+    if edge_grad == "auto" and _auto_paths(scene, params, bounds, spp):
+        loose = dict(rtol=max(POLISH_RTOL, rtol or 0.0), atol=max(POLISH_ATOL, atol or 0.0))
     first = _fit_once(scene, targets, params, init=init, max_steps=max_steps, callback=callback,
                       edge_grad=edge_grad, **kw, **loose)
     if not first.edge_grad or first.result == "interrupted":
