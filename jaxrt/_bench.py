@@ -4,6 +4,13 @@ For each setting: compile time (first call minus steady state), steady-state tim
 ``repeats`` calls), RMSE and the largest pixel error against a reference rendered in float64
 with many samples and deep recursion. Writes a Markdown table, a CSV and a Pareto plot
 (error against time).
+
+Knobs (``SWEEPS``): ``spp`` (with each sampler), ``depth``, ``precision``, ``fresnel``,
+``branching``, ``specialization`` (the scene's program against the general one), ``accel``
+(each patch-search route, for scenes with triangles or quads), ``fit`` (the error of the
+parameters recovered by a fit with a cheaper setting from a target that is the reference) and
+``mitsuba`` (Mitsuba 3's ``llvm_ad_rgb`` on the same scene, where it can express it, at each
+spp: its time and its error against the same reference).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ class Row:
     time_ms: float
     rmse: float
     max_err: float
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)  # "param_err": largest relative error of a fit's parameters
 
 
 def _time(fn, repeats: int):
@@ -51,12 +58,30 @@ def reference(scene, *, spp: int = 256, max_depth: int = 10) -> np.ndarray:
         return np.asarray(render(scene, spp=spp, sampler=sampler, max_depth=max_depth, capacity=4.0), np.float64)
 
 
-SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization")
+SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization", "accel", "fit", "mitsuba")
+DEFAULT_SWEEPS = SWEEPS[:7]  # "fit" and "mitsuba" take longer: asked for by name
 
 
-def sweep(scene, *, sweeps=SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=3, spps=(1, 4, 16, 64),
-          depths=range(0, 9), base_spp=None, base_depth=None, progress=print) -> list[Row]:
-    """Measure each knob with the others at the scene's settings (or ``base_spp``/``base_depth``)."""
+def fit_parameters(scene) -> list[str]:
+    """What the ``fit`` knob recovers: each material's ``rho`` (if non-zero), ``rho_s`` and ``p``
+    (if it has highlights) and ``eta`` (if it refracts)."""
+    out = []
+    for m in scene.materials:
+        nz = lambda k: bool(np.any(np.asarray(scene.params[f"{m}.{k}"]) != 0))
+        if nz("rho"):
+            out.append(f"{m}.rho")
+        if nz("rho_s"):
+            out += [f"{m}.rho_s", f"{m}.p"]
+        if nz("rho_t"):
+            out.append(f"{m}.eta")
+    return out
+
+
+def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=3, spps=(1, 4, 16, 64),
+          depths=range(0, 9), base_spp=None, base_depth=None, progress=print, doc=None, base_dir=".") -> list[Row]:
+    """Measure each knob with the others at the scene's settings (or ``base_spp``/``base_depth``).
+
+    ``doc``/``base_dir``: the scene's document and its folder, for the ``mitsuba`` knob."""
     if ref is None:
         ref = reference(scene, spp=ref_spp, max_depth=ref_depth)
     spp0 = base_spp or scene.settings.spp
@@ -102,6 +127,103 @@ def sweep(scene, *, sweeps=SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=
 
         run("program", "specialized (scene's terms)")
         run("program", "general (every term)", params=parameters(scene))
+    if "accel" in sweeps and scene.geometry.patches is not None:
+        from .geometry import _embree
+
+        for route in ("bvh", "embree", "brute"):
+            if route == "embree" and not _embree.available():
+                continue
+            if route == "brute" and scene.geometry.patches.count > 20_000:
+                continue  # hours at a million triangles
+            run("accel", route, accel=route)
+    if "fit" in sweeps:
+        rows += _fit_rows(scene, ref, spp0, depth0, spps, progress)
+    if "mitsuba" in sweeps:
+        rows += _mitsuba_rows(doc, base_dir, ref, spps, depth0, repeats, progress)
+    return rows
+
+
+def _fit_rows(scene, ref, spp0, depth0, spps, progress) -> list[Row]:
+    """Fit :func:`fit_parameters` from 20% off the truth, with a cheaper setting each, to the
+    reference image; the row's time is the fit's, its error columns those of the recovered
+    render, and ``param_err`` the largest relative error of a recovered parameter."""
+    import fitting
+
+    paths = fit_parameters(scene)
+    if not paths:
+        return []
+    truth = {p: np.asarray(scene.params[p], np.float64) for p in paths}
+    init = {p: (np.minimum(v * 1.2, 0.95) if not p.endswith((".p", ".eta")) else v * 1.2).tolist()
+            for p, v in truth.items()}
+    settings = [(f"spp {s}", dict(spp=s)) for s in spps if s <= 16]
+    settings += [(f"max_depth {d}", dict(max_depth=d)) for d in sorted({1, depth0}) if d <= depth0]
+    settings += [("fresnel schlick", dict(render_options={"fresnel": "schlick"})),
+                 ("float32", dict(x32=True))]
+    rows = []
+    for name, kw in settings:
+        kw = dict(kw)
+        x32 = kw.pop("x32", False)
+        kw.setdefault("spp", spp0)
+        kw.setdefault("max_depth", depth0)
+        # the fit's solver calls the renderer back from its own thread, where a context manager's
+        # precision does not reach: switch the process's precision for the fit, then restore it
+        before = bool(jax.config.jax_enable_x64)
+        jax.config.update("jax_enable_x64", not x32)
+        try:
+            t0 = time.perf_counter()
+            res = fitting.fit(scene, ref, paths, init=init, max_steps=50, **kw)
+            t = time.perf_counter() - t0
+            opts = dict(kw.get("render_options") or {})
+            img = np.asarray(render(scene, {p: np.asarray(v) for p, v in res.recovered.items()},
+                                    spp=kw["spp"], max_depth=kw["max_depth"], **opts), np.float64)
+        finally:
+            jax.config.update("jax_enable_x64", before)
+        err = img - ref
+        perr = max(float(np.max(np.abs(np.asarray(res.recovered[p]) - v) / np.maximum(np.abs(v), 1e-12)))
+                   for p, v in truth.items())
+        row = Row("fit", name, 0.0, t * 1e3, float(np.sqrt(np.mean(err**2))), float(np.abs(err).max()),
+                  {"param_err": perr})
+        rows.append(row)
+        if progress:
+            progress(f"  {'fit':10s} {name:24s} fit {t:6.2f} s  rmse {row.rmse:.2e}  parameters off by {perr:.2e}")
+    return rows
+
+
+def _mitsuba_rows(doc, base_dir, ref, spps, depth, repeats, progress) -> list[Row]:
+    """Mitsuba 3 (``llvm_ad_rgb``) on the same scene at each spp: steady-state time (its scene
+    loaded once, kernels compiled in the warm-up) and error against the same reference."""
+    from . import mitsuba
+
+    if doc is None or not mitsuba.available("llvm_ad_rgb"):
+        if progress:
+            progress("  mitsuba: not available (pip install mitsuba; libLLVM 19), skipped")
+        return []
+    mi = mitsuba._mitsuba("llvm_ad_rgb")
+    try:
+        mitsuba._check_doc(doc)
+        loaded = {spp: [mi.load_dict(d) for d in mitsuba.passes(doc, base_dir=base_dir, spp=spp, max_depth=depth)]
+                  for spp in spps}
+    except ValueError as e:
+        if progress:
+            progress(f"  mitsuba: cannot express this scene ({e}), skipped")
+        return []
+    rows = []
+    for spp in spps:
+        scenes = loaded[spp]
+        calls = iter(range(10**6))
+
+        def once():
+            seed = next(calls)
+            return sum(np.asarray(mi.render(sc, spp=spp, seed=seed), np.float64) for sc in scenes)
+
+        img, c, t = _time(once, repeats)
+        err = img - ref
+        row = Row("mitsuba", f"llvm_ad_rgb spp {spp}", c, t * 1e3, float(np.sqrt(np.mean(err**2))),
+                  float(np.abs(err).max()))
+        rows.append(row)
+        if progress:
+            progress(f"  {'mitsuba':10s} {row.setting:24s} compile {c:6.2f} s  time {t * 1e3:8.1f} ms  "
+                     f"rmse {row.rmse:.2e}  max {row.max_err:.2e}")
     return rows
 
 
@@ -112,9 +234,11 @@ def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
     os.makedirs(out_dir, exist_ok=True)
     paths = {k: os.path.join(out_dir, f) for k, f in (("md", "bench.md"), ("csv", "bench.csv"), ("png", "pareto.png"))}
     lines = ([f"# {title}", ""] if title else []) + [
-        "| knob | setting | compile (s) | time (ms) | RMSE | max error |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r.knob} | {r.setting} | {r.compile_s:.2f} | {r.time_ms:.1f} | {r.rmse:.2e} | {r.max_err:.2e} |"
-              for r in rows]
+        "| knob | setting | compile (s) | time (ms) | RMSE | max error | fit: parameter error |",
+        "|---|---|---|---|---|---|---|"]
+    perr = lambda r: f"{r.extra['param_err']:.2e}" if "param_err" in r.extra else ""
+    lines += [f"| {r.knob} | {r.setting} | {r.compile_s:.2f} | {r.time_ms:.1f} | {r.rmse:.2e} | {r.max_err:.2e} "
+              f"| {perr(r)} |" for r in rows]
     md = "\n".join(lines) + "\n"
 
     def write_md(tmp):
@@ -124,9 +248,10 @@ def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
     def write_csv(tmp):
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["knob", "setting", "compile_s", "time_ms", "rmse", "max_err"])
+            w.writerow(["knob", "setting", "compile_s", "time_ms", "rmse", "max_err", "param_err"])
             for r in rows:
-                w.writerow([r.knob, r.setting, f"{r.compile_s:.4f}", f"{r.time_ms:.3f}", f"{r.rmse:.6e}", f"{r.max_err:.6e}"])
+                w.writerow([r.knob, r.setting, f"{r.compile_s:.4f}", f"{r.time_ms:.3f}", f"{r.rmse:.6e}",
+                            f"{r.max_err:.6e}", f"{r.extra['param_err']:.6e}" if "param_err" in r.extra else ""])
 
     def write_png(tmp):
         import matplotlib
@@ -135,18 +260,19 @@ def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(7, 5))
-        for knob in dict.fromkeys(r.knob for r in rows):
-            rs = [r for r in rows if r.knob == knob]
+        rows_ = [r for r in rows if r.knob != "fit"]  # a fit's time is not a render's
+        for knob in dict.fromkeys(r.knob for r in rows_):
+            rs = [r for r in rows_ if r.knob == knob]
             ax.scatter([r.time_ms for r in rs], [max(r.rmse, 1e-12) for r in rs], label=knob)
             for r in rs:
                 ax.annotate(r.setting, (r.time_ms, max(r.rmse, 1e-12)), fontsize=6, alpha=0.7)
-        pts = sorted((r.time_ms, max(r.rmse, 1e-12)) for r in rows)
+        pts = sorted((r.time_ms, max(r.rmse, 1e-12)) for r in rows_ if r.knob != "mitsuba")
         front, best = [], np.inf
         for t, e in pts:
             if e < best:
                 front.append((t, e))
                 best = e
-        ax.plot(*zip(*front), "k--", lw=0.8, label="Pareto front")
+        ax.plot(*zip(*front), "k--", lw=0.8, label="Pareto front (jaxrt)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("steady-state render time (ms)")

@@ -31,8 +31,10 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
     b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
     b.add_argument("--out", default="bench_out", help="folder for bench.md, bench.csv and pareto.png")
-    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization",
-                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization")
+    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization,accel",
+                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization, accel "
+                        "(the default), and fit (parameter error of fits with cheaper settings) and mitsuba "
+                        "(Mitsuba 3 llvm_ad_rgb on the same scene), or all")
     b.add_argument("--size", help="override the camera size, WIDTHxHEIGHT (e.g. 160x120)")
     b.add_argument("--spps", default="1,4,16,64", help="samples per pixel to sweep")
     b.add_argument("--depths", default="0-8", help="max_depth range to sweep, LO-HI")
@@ -131,6 +133,8 @@ def bench_command(args) -> int:
     except ValueError:
         return _fail(f"--depths must be LO-HI and --spps a comma-separated list, got {args.depths!r}, {args.spps!r}")
     sweeps = tuple(x.strip() for x in args.sweep.split(",") if x.strip())
+    if sweeps == ("all",):
+        sweeps = _bench.SWEEPS
     unknown = [x for x in sweeps if x not in _bench.SWEEPS]
     if unknown:
         return _fail(f"--sweep: unknown knob(s) {', '.join(unknown)} (known: {', '.join(_bench.SWEEPS)})")
@@ -139,7 +143,17 @@ def bench_command(args) -> int:
     t0 = time.perf_counter()
     ref = _bench.reference(scene, spp=args.ref_spp, max_depth=args.ref_depth)
     print(f"reference rendered in {time.perf_counter() - t0:.1f} s")
-    rows = _bench.sweep(scene, sweeps=sweeps, ref=ref, repeats=args.repeats, spps=spps, depths=range(lo, hi + 1))
+    doc = None
+    if "mitsuba" in sweeps:  # the bridge converts the document (with the --size camera)
+        import json
+
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+        if args.size:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+            doc["camera"] = dict(doc["camera"], width=w, height=h)
+    rows = _bench.sweep(scene, sweeps=sweeps, ref=ref, repeats=args.repeats, spps=spps, depths=range(lo, hi + 1),
+                        doc=doc, base_dir=os.path.dirname(os.path.abspath(path)))
     paths = _bench.write(rows, args.out, title=f"jaxrt bench: {os.path.basename(path)} at {cam.width}x{cam.height}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")
     return 0

@@ -19,7 +19,6 @@ def default_scene_path():
 # stopped: marked `wip` (deselected by default, see pyproject.toml; run them with `-m wip`).
 # Each entry is removed by the session that closes its issue.
 WIP = {
-    "test_bench.py": "issue 6: jaxrt bench tests, being finished",
 }
 WIP_NOTEBOOKS = ("03_", "04_", "05_")  # issue 8: notebooks being finished
 

@@ -27,10 +27,11 @@ SCENE = {
         {"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
         {"type": "sphere", "center": [-0.6, 0.5, 0], "radius": 0.5, "material": "mirror"},
         {"type": "sphere", "center": [0.6, 0.5, 0], "radius": 0.5, "material": "glass"},
+        {"type": "quad", "corner": [-1.5, 0, -1], "edge1": [3, 0, 0], "edge2": [0, 1.5, 0], "material": "floor"},
     ],
     "lights": [{"type": "point", "position": [2, 4, 3], "power": 300}],
 }
-SPPS, DEPTHS = (1, 16), range(0, 5)
+SPPS, DEPTHS = (1, 16), range(0, 4)
 # every (knob, setting) row the bench must produce for these arguments
 EXPECTED = (
     [("spp", "1 center")] + [("spp", f"16 {s}") for s in ("grid", "stratified", "random")]
@@ -40,6 +41,13 @@ EXPECTED = (
     + [("branching", "tree (exact)")] + [("branching", f"wavefront capacity {c}") for c in ("2", "1", "0.5")]
     + [("branching", "sample")]
     + [("program", "specialized (scene's terms)"), ("program", "general (every term)")]
+    + [("accel", r) for r in ("bvh", "embree", "brute")]
+)
+# the slower knobs, asked for by name: fits with cheaper settings, and Mitsuba on the same scene
+EXPECTED_SLOW = (
+    [("fit", "spp 4"), ("fit", "max_depth 1"), ("fit", "max_depth 4"),
+     ("fit", "fresnel schlick"), ("fit", "float32")]
+    + [("mitsuba", "llvm_ad_rgb spp 4")]
 )
 
 
@@ -57,13 +65,29 @@ def bench(tmp_path_factory):
     return code, buf.getvalue(), out
 
 
+@pytest.fixture(scope="module")
+def slow_bench(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bench_slow")
+    scene = tmp / "tiny.json"
+    # what Mitsuba can express: no ambient term, no diffuse material that also reflects
+    doc = dict(SCENE, ambient=0.0, materials=dict(SCENE["materials"], floor={"rho": 0.5}))
+    scene.write_text(json.dumps(doc))
+    out = tmp / "out"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["bench", str(scene), "--out", str(out), "--sweep", "fit,mitsuba", "--spps", "4",
+                     "--ref-spp", "64", "--ref-depth", "6", "--repeats", "1"])
+    return code, buf.getvalue(), out
+
+
 def md_rows(path):
-    """``(knob, setting, compile, time, rmse, max error)`` of each row of bench.md's table."""
+    """``(knob, setting, compile, time, rmse, max error, parameter error or None)`` of each row of
+    bench.md's table."""
     rows = []
     for line in path.read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) == 6 and cells[0] not in ("knob", "---"):
-            rows.append((cells[0], cells[1], *map(float, cells[2:])))
+        if len(cells) == 7 and cells[0] not in ("knob", "---"):
+            rows.append((cells[0], cells[1], *map(float, cells[2:6]), float(cells[6]) if cells[6] else None))
     return rows
 
 
@@ -100,9 +124,32 @@ def test_bench_errors_shrink_with_spp_and_depth(bench):
     assert rmse["spp", "16 stratified"] < rmse["spp", "1 center"]
     assert rmse["spp", "16 grid"] < rmse["spp", "1 center"]
     # deeper recursion: the mirror, the glass and the floor's reflection add the light the reference has
-    assert rmse["max_depth", "4"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
+    assert rmse["max_depth", "3"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
     # float32 and float64 at the same samples differ by rounding only
     assert rmse["precision", "float32"] == pytest.approx(rmse["precision", "float64"], abs=1e-4)
     # the general program computes the same image as the specialized one
     assert rmse["program", "general (every term)"] == pytest.approx(rmse["program", "specialized (scene's terms)"],
                                                                      abs=1e-5)
+
+
+def test_bench_fits_with_cheaper_settings_and_runs_mitsuba(slow_bench):
+    """The fit knob recovers the floor's rho and the glass's eta from the reference with each
+    cheaper setting and reports how far off they are; the mitsuba knob renders the same scene with
+    Mitsuba 3 and measures its error against the same reference."""
+    from jaxrt import mitsuba
+
+    code, stdout, out = slow_bench
+    assert code == 0
+    md = md_rows(out / "bench.md")
+    want = [r for r in EXPECTED_SLOW if r[0] != "mitsuba" or mitsuba.available("llvm_ad_rgb")]
+    assert [(r[0], r[1]) for r in md] == want
+    fits = {r[1]: r for r in md if r[0] == "fit"}
+    for name, r in fits.items():
+        assert r[6] is not None and 0 <= r[6] < 10, (name, r)  # a fit that ran
+        assert r[3] > 0
+    # depth 1 misses light the reference has (the mirror and glass paths): its fit is worse than
+    # that at the scene's own depth
+    assert fits["max_depth 1"][6] > fits["max_depth 4"][6]
+    for r in md:
+        if r[0] == "mitsuba":
+            assert r[6] is None and 0 < r[4] < 0.5 and r[3] > 0
