@@ -48,7 +48,7 @@ class Plan:
     sampler: str
     max_depth: int
     branching: str
-    capacity: int  # rays per level for "wavefront"
+    capacity: float  # "wavefront": rays per level, as a multiple of the batch's camera rays
     ambient: bool
     diffuse: bool
     phong: bool
@@ -189,7 +189,7 @@ def _sample_branch(children, key, offset):
                 pick(refl.alive, refr.alive))
 
 
-def _next_level(plan: Plan, children, key, offset):
+def _next_level(plan: Plan, children, key, offset, capacity: int):
     """The next level's rays from a level's candidate children, and the path weight dropped."""
     zero = jnp.zeros((), children[0].w.dtype)
     if len(children) == 1:
@@ -197,7 +197,7 @@ def _next_level(plan: Plan, children, key, offset):
     if plan.branching == "tree":
         return _concat(children), zero
     if plan.branching == "wavefront":
-        return _compact(_concat(children), plan.capacity)
+        return _compact(_concat(children), capacity)
     return _sample_branch(children, key, offset), zero
 
 
@@ -220,6 +220,8 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     """
     radiance = jnp.zeros((rays.o.shape[0], 3), rays.o.dtype)
     dropped = jnp.zeros((), rays.o.dtype)
+    # slots per wavefront level, from this batch's camera rays (a tile's or a shard's, not the image's)
+    capacity = max(1, int(np.ceil(plan.capacity * rays.o.shape[0])))
 
     def level(rays, radiance, depth, key, last, first=False):
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
@@ -228,7 +230,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         radiance = radiance.at[rays.sample].add(contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)
-        nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), offset)
+        nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), offset, capacity)
         return nxt, radiance, lost
 
     branches = plan.mirror or plan.refract

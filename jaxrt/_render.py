@@ -89,11 +89,12 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     any_rho = any(live(f"{m}.rho") for m in names)
     can_reflect = tuple(depth > 0 and live(f"{m}.rho_r") for m in names)
     can_refract = tuple(depth > 0 and live(f"{m}.rho_t") for m in names)
-    n0 = scene.camera.width * scene.camera.height * spp
-    cap = int(np.ceil((DEFAULT_CAPACITY if capacity is None else capacity) * n0))
+    cap = float(DEFAULT_CAPACITY if capacity is None else capacity)
+    if not (cap > 0 and np.isfinite(cap)):
+        raise ValueError(f"capacity must be a positive number, got {capacity!r}")
     return Plan(
         spp=spp, sampler=sampler, max_depth=depth, branching=branching,
-        capacity=max(cap, 1),
+        capacity=cap,
         ambient=any_rho and live("ambient"), diffuse=lights and any_rho,
         phong=lights and any(live(f"{m}.rho_s") for m in names),
         mirror=any(can_reflect), refract=any(can_refract),
@@ -141,6 +142,14 @@ _render_rows = jax.jit(_rows, static_argnames=("plan", "rows"))
 
 def _sharded(scene: Scene, params, seed, plan: Plan, mesh, rows: int):
     """The image split by rows over the devices of ``mesh`` (one axis), padded to a multiple."""
+    image, dropped = _sharded_program(plan, mesh, rows)(scene, params, seed)
+    return image[: scene.camera.height], dropped / mesh.devices.size
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_program(plan: Plan, mesh, rows: int):
+    """The jit-compiled ``shard_map`` of :func:`_rows` over ``mesh``, built once per plan, mesh and
+    shard height (a new function object per call would be traced and compiled again each time)."""
     from jax.sharding import AxisType, Mesh
     from jax.sharding import PartitionSpec as P
 
@@ -148,16 +157,14 @@ def _sharded(scene: Scene, params, seed, plan: Plan, mesh, rows: int):
     # arrays (parameters and gradients stay ordinary replicated arrays)
     mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
     axis = mesh.axis_names[0]
-    ndev = mesh.devices.size
 
     def shard(scene, params, seed):
         row0 = jax.lax.axis_index(axis) * rows
         image, dropped = _rows(scene, params, seed, plan, row0, rows)
         return image, jax.lax.psum(dropped, axis)
 
-    f = jax.shard_map(shard, mesh=mesh, in_specs=(P(), P(), P()), out_specs=(P(axis), P()), check_vma=False)
-    image, dropped = jax.jit(f)(scene, params, seed)
-    return image[: scene.camera.height], dropped / ndev
+    return jax.jit(jax.shard_map(shard, mesh=mesh, in_specs=(P(), P(), P()), out_specs=(P(axis), P()),
+                                 check_vma=False))
 
 
 _device_scenes: dict[int, tuple] = {}
@@ -279,8 +286,6 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
     of dicts, one per scene. ``mesh`` (a one-axis ``jax.sharding.Mesh``) splits the batch
     over its devices. Render settings are shared and come from the first scene.
     """
-    from jax.sharding import AxisType, Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     dtype = jnp.result_type(float)
     if isinstance(scenes, Scene):  # one scene, params batched along axis 0
@@ -318,19 +323,31 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
     stacked_params = jax.tree.map(lambda *xs: jnp.stack(xs), *(merge(sc, p, dtype) for sc, p in zip(scenes, per_scene)))
     seed = jnp.asarray(first.settings.seed if seed is None else seed, jnp.uint32)
     h = first.camera.height
-    fn = jax.vmap(lambda sc, p: _rows(sc, p, seed, plan, 0, h)[0])
     if mesh is not None and mesh.devices.size > 1:
-        mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
         ndev = mesh.devices.size
         pad = (-b) % ndev
         if pad:
             rep = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
             stacked_scene, stacked_params = jax.tree.map(rep, (stacked_scene, stacked_params))
-        sh = NamedSharding(mesh, P(mesh.axis_names[0]))
+        return _batch_program(plan, h, mesh)(stacked_scene, stacked_params, seed)[:b]
+    return _batch_program(plan, h, None)(stacked_scene, stacked_params, seed)
 
-        def fn_sharded(sc, p):  # views split over the devices; XLA partitions the vmapped batch
-            sc, p = jax.lax.with_sharding_constraint((sc, p), sh)
-            return jax.lax.with_sharding_constraint(fn(sc, p), sh)
 
-        return jax.jit(fn_sharded)(stacked_scene, stacked_params)[:b]
-    return jax.jit(fn)(stacked_scene, stacked_params)
+@functools.lru_cache(maxsize=64)
+def _batch_program(plan: Plan, rows: int, mesh):
+    """The jit-compiled vmap of :func:`_rows` over stacked scenes and parameters (views split over
+    the devices of ``mesh`` when given), built once per plan, height and mesh."""
+    from jax.sharding import AxisType, Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    fn = jax.vmap(lambda sc, p, seed: _rows(sc, p, seed, plan, 0, rows)[0], in_axes=(0, 0, None))
+    if mesh is None:
+        return jax.jit(fn)
+    mesh = Mesh(mesh.devices, mesh.axis_names, axis_types=(AxisType.Auto,) * len(mesh.axis_names))
+    sh = NamedSharding(mesh, P(mesh.axis_names[0]))
+
+    def fn_sharded(sc, p, seed):  # views split over the devices; XLA partitions the vmapped batch
+        sc, p = jax.lax.with_sharding_constraint((sc, p), sh)
+        return jax.lax.with_sharding_constraint(fn(sc, p, seed), sh)
+
+    return jax.jit(fn_sharded)

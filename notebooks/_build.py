@@ -528,8 +528,9 @@ general one (every term kept, as when all parameters are differentiated). It wri
 and `pareto.png` (error against time).
 
 Each setting is its own compiled program, so the sweep below is small: the bundled scene (a plastic sphere, a
-glass sphere, a slightly mirroring floor; 4 stratified samples, depth 4, float32) at the notebook's size, every
-knob once (in CI only spp 1, depth 1 and float64). Every row changes one knob from those scene settings, so the
+glass sphere, a slightly mirroring floor; 4 stratified samples, depth 4, float32) at the notebook's size, most
+knobs once (in CI only spp 1, depth 1 and float64; the branching modes, the acceleration routes, fits with
+cheaper settings and Mitsuba 3 on the same scene are `--sweep branching,accel,fit,mitsuba` from a shell). Every row changes one knob from those scene settings, so the
 `float32` row is the scene as it is. For real numbers run the full sweep from a shell:
 `jaxrt bench default --size 320x240 --out bench_out`."""),
     code(SETUP + '''
@@ -540,9 +541,9 @@ out = tempfile.mkdtemp(prefix="jaxrt-bench-")
 if W <= 64:   # CI: three programs and a small reference
     knobs = ["--sweep", "spp,depth,precision", "--spps", "1", "--depths", "1-1",
              "--ref-spp", "16", "--ref-depth", "6", "--repeats", "1"]
-else:         # every knob once: about 13 programs
-    knobs = ["--sweep", "spp,depth,precision,fresnel,branching,specialization", "--spps", "1,4",
-             "--depths", "1-2", "--ref-spp", "36", "--repeats", "2"]
+else:         # most knobs once: about 10 programs, a couple of minutes (branching: from a shell)
+    knobs = ["--sweep", "spp,depth,precision,fresnel,specialization", "--spps", "1,4",
+             "--depths", "1-2", "--ref-spp", "16", "--repeats", "2"]
 args = ["bench", "default", "--size", f"{W}x{H}", "--out", out] + knobs
 print("jaxrt " + " ".join(shlex.quote(a) for a in args))
 t0 = time.perf_counter()
@@ -577,8 +578,9 @@ print("A compile time of 0 means an earlier row had already compiled that very p
   default `wavefront` branching. Milliseconds per frame once compiled; the error is aliasing at edges.
 * **Fitting**: float32 (or float64 for the last digits and for gradient checks), a *fixed* sampler (`center`
   or `stratified` with a fixed seed, so every iteration sees the same samples and the loss is smooth), spp 1
-  to 4, depth just enough for the light paths that matter (glass needs 2 or more), and the same program for
-  every iteration: `fitting.fit` varies only values, so it compiles once.
+  to 4 (4 or more when fitting a glass's η: `fitting.fit` then differentiates η as the antialiased pixel, which
+  sees the edges seen through the glass move), depth just enough for the light paths that matter (glass needs
+  2 or more), and the same program for every iteration: `fitting.fit` varies only values, so it compiles once.
 * **References**: float64, many `stratified` samples (64 or more), deep recursion (8-10) and `branching="tree"`
   or a capacity large enough that nothing is dropped (`render(..., return_info=True)` reports it).
 

@@ -20,7 +20,7 @@ def default_scene_path():
 # Each entry is removed by the session that closes its issue.
 WIP = {
 }
-WIP_NOTEBOOKS = ("03_", "04_", "05_")  # issue 8: notebooks being finished
+WIP_NOTEBOOKS = ()  # notebooks of an open issue, by name prefix (none now)
 
 
 def pytest_collection_modifyitems(config, items):

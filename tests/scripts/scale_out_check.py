@@ -62,4 +62,15 @@ check("batched params", jaxrt.render_batch(scene, {"glass.eta": etas}, spp=1),
 mv = lambda e, **kw: jnp.sum(jaxrt.render_batch(views, {"glass.eta": e}, spp=1, **kw) ** 2)
 check("multi-view grad, views sharded", jax.grad(lambda e: mv(e, mesh=mesh))(1.5), jax.grad(mv)(1.5), 1e-9)
 
+# compiled once: rendering again (other parameter values, another seed) reuses the sharded and
+# batched programs instead of tracing and compiling them anew (regression: each call compiled)
+from jaxrt import _render  # noqa: E402
+
+before = (_render._sharded_program.cache_info().misses, _render._batch_program.cache_info().misses)
+with jax.log_compiles(False):
+    jaxrt.render(scene, {"glass.eta": jnp.asarray(1.6)}, mesh=mesh, spp=4, sampler="random", max_depth=3, seed=5)
+    jaxrt.render_batch(views, {"glass.eta": 1.7}, spp=1, mesh=mesh)
+after = (_render._sharded_program.cache_info().misses, _render._batch_program.cache_info().misses)
+check("sharded and batched programs reused", np.asarray(after), np.asarray(before), 0)
+
 sys.exit(1 if failures else 0)
