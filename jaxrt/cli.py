@@ -27,6 +27,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fresnel", choices=("none", "exact", "schlick"), help="swap the Fresnel model of materials that have one (none: off)")
     r.add_argument("--branching", choices=("wavefront", "tree", "sample"), help="recursion mode (default wavefront)")
     r.add_argument("--capacity", type=float, help="wavefront rays per level, as a multiple of the camera rays")
+    r.add_argument("--accel", choices=("auto", "bvh", "embree", "brute"),
+                   help="triangle search route (default auto: Embree on CPU, the JAX BVH elsewhere)")
+    r.add_argument("--tile", type=int, metavar="ROWS", help="render in tiles of this many rows (bounded memory)")
     r.add_argument("--x64", action="store_true", help="render in float64")
     b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
     b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
@@ -70,7 +73,7 @@ def render_command(args) -> int:
     if os.path.splitext(args.output)[1].lower() not in (".exr", ".png"):
         return _fail(f"{args.output}: output must end in .exr or .png")
     kw = dict(spp=args.spp, max_depth=args.max_depth, sampler=args.sampler, seed=args.seed, fresnel=args.fresnel,
-              branching=args.branching, capacity=args.capacity)
+              branching=args.branching, capacity=args.capacity, accel=args.accel, tile=args.tile)
     try:
         t0 = time.perf_counter()
         image, info = jaxrt.render(scene, return_info=True, **kw)
