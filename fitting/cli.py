@@ -120,7 +120,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--out", metavar="DIR", help="also write the target, RESULT.json, residual and plot here")
     d.add_argument("--width", type=int, default=160)
     d.add_argument("--height", type=int, default=120)
-    d.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1: pixel centres)")
+    d.add_argument("--spp", type=int, default=4,
+                   help="samples per pixel (default 4, stratified: eta is differentiated as the antialiased pixel)")
     d.add_argument("--solver", default="lm", choices=("lm", "gauss-newton", "dogleg", "bfgs", "adam"))
     d.add_argument("--max-steps", type=int, default=50)
     d.add_argument("-q", "--quiet", action="store_true")

@@ -6,10 +6,10 @@ mirroring floor) is rendered at a reduced size, then ``plastic.rho``, ``plastic.
 
 About ``glass.eta``: through the glass one sees the floor's shadow edges and the horizon, and
 these edges move with ``eta``. The renderer's derivatives are those of point samples, which
-miss edge motion, so at spp 1 (the default: one sample per pixel, where the pixel is the point
-sample) the fit of ``eta`` stops a little short of the truth (about 1e-4 relative). With
-``--spp 4`` the fit differentiates ``eta`` as the antialiased pixel (``fit(..., edge_grad="auto")``)
-and recovers it to about 2e-6, in about twice the time.
+miss edge motion, so with one sample per pixel (``--spp 1``: the pixel is the point sample) the
+fit of ``eta`` stops a little short of the truth (9.6e-5 relative, in 13 s). At the default spp 4
+the fit differentiates ``eta`` as the antialiased pixel, then polishes with plain AD
+(``fit(..., edge_grad="auto")``), and recovers every parameter to about 1e-13 (84 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def default_scene_path() -> str:
     return str(resources.files("jaxrt") / "scenes" / "default.json")
 
 
-def demo_document(width: int = 160, height: int = 120, spp: int = 1) -> dict:
+def demo_document(width: int = 160, height: int = 120, spp: int = 4) -> dict:
     """The bundled scene's document at another size and sample count."""
     with resources.files("jaxrt").joinpath("scenes", "default.json").open("r", encoding="utf-8") as f:
         doc = json.load(f)
@@ -44,7 +44,7 @@ def _relative_error(true, got):
     return float(np.max(np.abs(g - t) / np.abs(t)))
 
 
-def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 1, solver: str = "lm",
+def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver: str = "lm",
              max_steps: int = 50, callback=None, printer=print):
     import jaxrt
 
@@ -74,7 +74,7 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 1, solver
         how = ("the eta derivative was that of the antialiased pixels (edge_grad), whose sampling error remains"
                if result.edge_grad else
                "with one sample per pixel the eta derivative is that of point samples, which misses the shadow edges "
-               "and the horizon moving through the glass (--spp 4 uses the pixel's derivative: about 2e-6)")
+               "and the horizon moving through the glass (spp 4, the default, uses the pixel's derivative)")
         printer(f"note: glass.eta is {eta_off:.2g} off ({within} 3 standard errors): {how}")
     printer(f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps; fit {result.wall_time_s:.1f} s, "
             f"total {time.perf_counter() - t0:.1f} s")
