@@ -210,6 +210,8 @@ _KEEP_SEARCH = jax.checkpoint_policies.save_only_these_names(SEARCH)
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample ``(N0, 3)`` and the path weight dropped by capacity limits.
 
+    ``rays``: the camera batch, in sample order (``rays.sample == arange(N0)``).
+
     ``eps`` is the ray offset against self-intersection (a traced scalar, so scenes of
     different sizes share one compiled program). ``offset`` is the global index of the batch's first camera sample (for tiles and shards),
     so random choices depend only on the sample, not on how the image is split.
@@ -227,7 +229,8 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
                                                 plan.max_depth if last else 0, k)
         contrib, children = jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, rays, eps, jax.random.fold_in(key, depth))
-        radiance = radiance.at[rays.sample].add(contrib)
+        # the camera batch is in sample order (``rays.sample == arange``): a plain add, no scatter
+        radiance = radiance + contrib if first else radiance.at[rays.sample].add(contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)
         nxt, lost = _next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), offset, capacity)
