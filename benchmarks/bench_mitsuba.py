@@ -419,7 +419,7 @@ def _scoped_stages():
     from jaxrt import _render as R
 
     targets = [(I, "closest_hit", "closest_hit"), (I, "occluded", "shadow_rays"), (I, "surface", "surface"),
-               (I, "_local", "shading"), (I, "_compact", "compaction"), (I, "_concat", "concat"),
+               (I, "_local", "shading"), (I, "_compact", "compaction"),
                (I, "_sample_branch", "sample_branch"), (I, "refract", "fresnel_refract"),
                (I, "fresnel_exact", "fresnel_refract"), (I, "fresnel_schlick", "fresnel_refract"),
                (R, "camera_rays", "camera")]
@@ -611,7 +611,8 @@ def level_occupancy(scene, spp):
                                    jax.random.fold_in(key, depth))
             if not children:
                 break
-            rays, _ = I._next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), 0)
+            rays, _ = I._next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), 0,
+                                         max(1, int(np.ceil(plan.capacity * n))))
     return dict(camera_rays=n, levels=levels)
 
 

@@ -7,9 +7,15 @@ the ray belongs to) and turned into the next level's rays: mirror rays with weig
 compile time grows linearly with ``max_depth``, and each level is rematerialized in reverse
 mode (``jax.checkpoint``), so memory holds one level's intermediates at a time.
 
+Every level after the first is *compacted* (its live rays first, in order: ``_compact``) and
+run in chunks, a ``lax.scan`` whose chunks without a live ray take a ``lax.cond`` branch that
+computes nothing (``_chunked``): a level costs in proportion to the rays still alive, not to
+its slots. (Rays die where they escape to the background or meet a material that neither
+reflects nor transmits; in the bundled mirror scene 23% of the slots of levels 1-6 are live.)
+
 How the next level is formed (``branching``) is the speed/accuracy knob:
 
-* ``"tree"``: every branch of every ray; level ``k`` has ``2^k`` times as many rays as
+* ``"tree"``: every branch of every ray; level ``k`` has ``2^k`` times as many slots as
   level 0 where both reflection and refraction exist. Exact.
 * ``"wavefront"``: the live rays (those whose material reflects or transmits at all) are
   compacted into a fixed capacity per level. Exact while no level overflows; otherwise the
@@ -57,6 +63,9 @@ class Plan:
     fresnel: tuple[str, ...]  # per material
     can_reflect: tuple[bool, ...]  # per material: a mirror ray can carry weight
     can_refract: tuple[bool, ...]
+    # rays per chunk of a compacted level (``_chunked``); 0: automatic (1/16 of the camera
+    # rays, at least 1024); -1: whole levels (``render_batch``: under ``vmap`` every chunk runs)
+    chunk: int = 0
     accel: str = "brute"  # how patches are searched: "brute", "bvh" or "embree" (geometry._patch.resolve)
 
     @property
@@ -70,6 +79,17 @@ class Rays(NamedTuple):
     w: jnp.ndarray  # (N, 3) path weight
     sample: jnp.ndarray  # (N,) index of the pixel sample the ray contributes to
     alive: jnp.ndarray  # (N,) bool
+
+
+class Branches(NamedTuple):
+    """A level's candidate children: one ray per branch kind (mirror, refracted) per parent ray.
+    The branches share the origin (the hit point) and the pixel sample, stored once."""
+
+    o: jnp.ndarray  # (N, 3)
+    sample: jnp.ndarray  # (N,)
+    d: tuple  # per branch: (N, 3) unit
+    w: tuple  # per branch: (N, 3)
+    alive: tuple  # per branch: (N,) bool
 
 
 class Materials(NamedTuple):
@@ -117,7 +137,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     radiance = jnp.where(missed[:, None], params["background"], local)
     contrib = jnp.where(rays.alive[:, None], rays.w * radiance, 0.0)
     if depth >= plan.max_depth or not (plan.mirror or plan.refract):
-        return contrib, ()
+        return contrib, None
     m = surf.material
     live = rays.alive & ~missed
     eta = mats.eta[m]
@@ -134,13 +154,15 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
             f = jnp.where(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
         fres = (mode != 0)[:, None]
         f = f[:, None]
-    children = []
+    ds, ws, oks = [], [], []
     if plan.mirror:
         w_r = mats.rho_r[m]
         if plan.uses_fresnel:
             w_r = jnp.where(fres, w_r * f, w_r)
         ok = live & jnp.asarray(np.array(plan.can_reflect))[m]
-        children.append(Rays(surf.x, normalize(2.0 * cos1[:, None] * n - v), rays.w * w_r, rays.sample, ok))
+        ds.append(normalize(2.0 * cos1[:, None] * n - v))
+        ws.append(rays.w * w_r)
+        oks.append(ok)
     if plan.refract:
         t, tir = refract(v, n, eta1 / eta2)
         w_t = mats.rho_t[m]
@@ -148,63 +170,94 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
             w_t = jnp.where(fres, w_t * (1.0 - f), w_t)
         ok = live & ~tir & jnp.asarray(np.array(plan.can_refract))[m]
         w_t = jnp.where(tir[:, None], 0.0, w_t)
-        children.append(Rays(surf.x, normalize(t), rays.w * w_t, rays.sample, ok))
-    return contrib, tuple(children)
+        ds.append(normalize(t))
+        ws.append(rays.w * w_t)
+        oks.append(ok)
+    return contrib, Branches(surf.x, rays.sample, tuple(ds), tuple(ws), tuple(oks))
 
 
-def _concat(children):
-    """The children of all rays, interleaved (ray 0's mirror ray, ray 0's refracted ray, ray 1's
-    ...), so a capacity overflow drops both branches alike instead of all refracted rays first."""
-    return Rays(*(jnp.stack(parts, axis=1).reshape((-1,) + parts[0].shape[1:]) for parts in zip(*children)))
+def _compact(br: Branches, capacity: int):
+    """The live rays of all branches, in order and interleaved (ray 0's mirror ray, ray 0's
+    refracted ray, ray 1's ...: a capacity overflow drops both branches alike instead of all
+    refracted rays first), in exactly ``capacity`` slots, dead rays filling the rest; and the
+    path weight of the live rays that did not fit. One gather per field from the parents'
+    arrays, no interleaved copy of the candidates."""
+    k, n = len(br.d), br.o.shape[0]
+    alive = jnp.stack(br.alive, axis=1).reshape(-1)  # interleaved
+    pos = jax.lax.associative_scan(jnp.add, alive.astype(jnp.int32)) - 1  # slot of each live ray
+    src = jnp.zeros((capacity,), jnp.int32).at[jnp.where(alive, pos, capacity)].set(
+        jnp.arange(k * n, dtype=jnp.int32), mode="drop", unique_indices=True)
+    parent, which = src // k, src % k
 
+    def take(parts):
+        out = parts[0][parent]
+        for j in range(1, k):
+            out = jnp.where((which == j)[:, None], parts[j][parent], out)
+        return out
 
-def _compact(rays: Rays, capacity: int):
-    """Keep the live rays, in order, in exactly ``capacity`` slots (dead rays fill the rest);
-    return them and the path weight of the live rays that did not fit."""
-    n = rays.alive.shape[0]
-    if capacity >= n:
-        return _pad(rays, capacity), jnp.zeros((), rays.w.dtype)
-    (idx,) = jnp.nonzero(rays.alive, size=capacity, fill_value=0)
-    count = jnp.cumsum(rays.alive)
-    kept = jnp.arange(capacity) < count[-1]
-    out = Rays(rays.o[idx], rays.d[idx], rays.w[idx], rays.sample[idx], rays.alive[idx] & kept)
-    rank = count - 1
-    lost = rays.alive & (rank >= capacity)
-    dropped = jnp.sum(jnp.where(lost[:, None], jax.lax.stop_gradient(rays.w), 0.0)) / 3.0  # mean over channels
+    out = Rays(br.o[parent], take(br.d), take(br.w), br.sample[parent], jnp.arange(capacity) <= pos[-1])
+    lost = (alive & (pos >= capacity)).reshape(n, k)
+    w = jax.lax.stop_gradient(jnp.stack(br.w, axis=1))  # (n, k, 3)
+    dropped = jnp.sum(jnp.where(lost[:, :, None], w, 0.0)) / 3.0  # mean over channels
     return out, dropped
 
 
-def _sample_branch(children, key, offset):
-    refl, refr = children
-    a = jax.lax.stop_gradient(jnp.where(refl.alive, jnp.mean(refl.w, -1), 0.0))
-    b = jax.lax.stop_gradient(jnp.where(refr.alive, jnp.mean(refr.w, -1), 0.0))
+def _sample_branch(br: Branches, key, offset) -> Branches:
+    """One branch per ray, chosen with probability proportional to its mean weight."""
+    (d_r, d_t), (w_r, w_t), (ok_r, ok_t) = br.d, br.w, br.alive
+    a = jax.lax.stop_gradient(jnp.where(ok_r, jnp.mean(w_r, -1), 0.0))
+    b = jax.lax.stop_gradient(jnp.where(ok_t, jnp.mean(w_t, -1), 0.0))
     total = a + b
     p_r = jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), 1.0)
-    u = uniform_at(key, refl.sample + offset, (), p_r.dtype)  # per camera sample, not per batch slot
+    u = uniform_at(key, br.sample + offset, (), p_r.dtype)  # per camera sample, not per batch slot
     take_r = u < p_r
     prob = jnp.where(take_r, p_r, 1.0 - p_r)
     scale = jnp.where(prob > 0, 1.0 / jnp.where(prob > 0, prob, 1.0), 0.0)[:, None]
     pick = lambda x, y: jnp.where(take_r.reshape(take_r.shape + (1,) * (x.ndim - 1)), x, y)
-    return Rays(pick(refl.o, refr.o), pick(refl.d, refr.d), pick(refl.w, refr.w) * scale, refl.sample,
-                pick(refl.alive, refr.alive))
+    return Branches(br.o, br.sample, (pick(d_r, d_t),), (pick(w_r, w_t) * scale,), (pick(ok_r, ok_t),))
 
 
-def _next_level(plan: Plan, children, key, offset, capacity: int):
-    """The next level's rays from a level's candidate children, and the path weight dropped."""
-    zero = jnp.zeros((), children[0].w.dtype)
-    if len(children) == 1:
-        return children[0], zero
+def _next_level(plan: Plan, br: Branches, key, offset, capacity: int):
+    """The next level's rays from a level's candidate children, compacted (live rays first), and
+    the path weight dropped (only the wavefront's capacity can drop any)."""
+    n = br.o.shape[0]
+    if len(br.d) == 1:
+        return _compact(br, n)
     if plan.branching == "tree":
-        return _concat(children), zero
+        return _compact(br, 2 * n)
     if plan.branching == "wavefront":
-        return _compact(_concat(children), capacity)
-    return _sample_branch(children, key, offset), zero
+        return _compact(br, capacity)
+    return _compact(_sample_branch(br, key, offset), n)
 
 
 # Rematerialization keeps the searches' results (hit kind, index, t; shadow-ray blocked flags:
 # a few bytes per ray) and recomputes only the differentiable rebuild and shading: the search,
 # most of a level's cost in a scene of many shapes, is not repeated in the backward pass.
 _KEEP_SEARCH = jax.checkpoint_policies.save_only_these_names(SEARCH)
+
+
+def _chunked(fn, rays: Rays, chunk: int):
+    """``fn`` (one level: rays -> ``(contrib, children)``) on the live rays only.
+
+    ``rays`` is compacted (the live rays first). It is cut into chunks of ``chunk`` slots, run
+    as one ``lax.scan``; a chunk with no live ray takes a branch of ``lax.cond`` that computes
+    nothing (also in the backward pass), so a level costs in proportion to its live rays, not
+    to its slots. Under ``vmap`` the ``cond`` becomes a select and every chunk is computed.
+    """
+    n = rays.alive.shape[0]
+    chunks = -(-n // chunk)
+    rays = _pad(rays, chunks * chunk)
+    count = jnp.sum(rays.alive.astype(jnp.int32))
+    split = Rays(*(a.reshape((chunks, chunk) + a.shape[1:]) for a in rays))
+    shapes = jax.eval_shape(fn, jax.tree.map(lambda a: a[0], split))
+    skip = lambda r: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    def step(_, xs):
+        j, r = xs
+        return None, jax.lax.cond(j * chunk < count, fn, skip, r)
+
+    _, out = jax.lax.scan(step, None, (jnp.arange(chunks), split))
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
 
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
@@ -218,17 +271,27 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
 
     Levels whose ray batches have the same size (all levels after the first, except in the
     exact tree) run as one ``lax.scan``, so compile time does not grow with ``max_depth``;
-    the exact tree is unrolled, its batches doubling per level.
+    the exact tree is unrolled, its batches doubling per level. Every level after the first
+    is compacted (live rays first) and run in chunks (``_chunked``): its cost follows the rays
+    still alive.
     """
     radiance = jnp.zeros((rays.o.shape[0], 3), rays.o.dtype)
     dropped = jnp.zeros((), rays.o.dtype)
+    n0 = rays.o.shape[0]
     # slots per wavefront level, from this batch's camera rays (a tile's or a shard's, not the image's)
-    capacity = max(1, int(np.ceil(plan.capacity * rays.o.shape[0])))
+    capacity = max(1, int(np.ceil(plan.capacity * n0)))
+    chunk = plan.chunk or max(1024, -(-n0 // 16))
+    if chunk < 0:
+        chunk = None
 
     def level(rays, radiance, depth, key, last, first=False):
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
                                                 plan.max_depth if last else 0, k)
-        contrib, children = jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, rays, eps, jax.random.fold_in(key, depth))
+        run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
+        if first or chunk is None or rays.alive.shape[0] <= chunk:
+            contrib, children = run(rays)
+        else:
+            contrib, children = _chunked(run, rays, chunk)
         # the camera batch is in sample order (``rays.sample == arange``): a plain add, no scatter
         radiance = radiance + contrib if first else radiance.at[rays.sample].add(contrib)
         if last:

@@ -319,6 +319,8 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
         names |= {k for k, v in sc.params.items() if np.any(v != 0)}
     plan = make_plan(first, tuple(sorted(names)), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
                      branching=branching, capacity=capacity)
+    # whole levels: under vmap the chunks' lax.cond is a select that computes every chunk anyway
+    plan = dataclasses.replace(plan, chunk=-1)
     stacked_scene = jax.tree.map(lambda *xs: jnp.stack(xs), *(_on_device(sc, dtype) for sc in scenes))
     stacked_params = jax.tree.map(lambda *xs: jnp.stack(xs), *(merge(sc, p, dtype) for sc, p in zip(scenes, per_scene)))
     seed = jnp.asarray(first.settings.seed if seed is None else seed, jnp.uint32)

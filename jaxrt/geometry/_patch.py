@@ -94,16 +94,26 @@ def resolve_and_prepare(patches: Optional[Patches], accel: str = "auto") -> str:
 
 
 def _mt(v0, e1, e2, o, d):
-    """Moller-Trumbore: ``(t, u, v, det)``; ``det == 0`` means the ray is parallel."""
-    pvec = cross(d, e2)
-    det = dot(e1, pvec)
+    """Moller-Trumbore: ``(t, u, v, det)``; ``det == 0`` means the ray is parallel.
+
+    On the components (``[..., k]``) of broadcastable ``(..., 3)`` arrays: every step is
+    elementwise, so XLA fuses the whole test into one loop (``jnp.cross`` would build
+    ``(..., 3)`` temporaries by concatenation)."""
+    (vx, vy, vz), (ax, ay, az), (bx, by, bz) = _xyz(v0), _xyz(e1), _xyz(e2)
+    (ox, oy, oz), (dx, dy, dz) = _xyz(o), _xyz(d)
+    px, py, pz = dy * bz - dz * by, dz * bx - dx * bz, dx * by - dy * bx  # d x e2
+    det = ax * px + ay * py + az * pz
     inv = safe_div(1.0, det)
-    tvec = o - v0
-    u = dot(tvec, pvec) * inv
-    qvec = cross(tvec, e1)
-    v = dot(d, qvec) * inv
-    t = dot(e2, qvec) * inv
+    tx, ty, tz = ox - vx, oy - vy, oz - vz
+    u = (tx * px + ty * py + tz * pz) * inv
+    qx, qy, qz = ty * az - tz * ay, tz * ax - tx * az, tx * ay - ty * ax  # tvec x e1
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    t = (bx * qx + by * qy + bz * qz) * inv
     return t, u, v, det
+
+
+def _xyz(a):
+    return a[..., 0], a[..., 1], a[..., 2]
 
 
 def _crosses(det, e1e1, e2e2):
@@ -249,7 +259,7 @@ def rebuild(patches: Patches, idx: Int[Array, " N"], o, d):
     """Differentiable ``(t, geometric normal, shading normal)`` of the chosen patch."""
     v0, e1, e2 = patches.v0[idx], patches.e1[idx], patches.e2[idx]
     t, u, v, _ = _mt(v0, e1, e2, o, d)
-    ng = normalize(cross(e1, e2))
+    ng = normalize(cross(patches.e1, patches.e2))[idx]  # once per patch, then gathered per ray
     nv = patches.normals[idx]
     ns = normalize((1.0 - u - v)[:, None] * nv[:, 0] + u[:, None] * nv[:, 1] + v[:, None] * nv[:, 2])
     ns = jnp.where(dot(ns, ns)[:, None] > 0, ns, ng)

@@ -1,0 +1,126 @@
+"""The integrator's level machinery: compaction of the next level's rays, and levels run in
+chunks that skip the chunks with no live ray (``jaxrt._integrator._compact``, ``_chunked``).
+
+Chunking is an execution strategy only: the image and its derivatives must be the same, to
+rounding, whatever the chunk size, in every branching mode; and a chunk with no live ray must
+compute nothing."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import jaxrt
+from jaxrt import _integrator as I
+from jaxrt import _render as R
+
+GLASS = {
+    "format": 1,
+    "camera": {"eye": [0, 1.5, 4], "look_at": [0, 1, 0], "up": [0, 1, 0], "fov": 30, "width": 12, "height": 10},
+    "render": {"spp": 4, "sampler": "stratified", "max_depth": 4},
+    "background": [0.1, 0.2, 0.4], "ambient": 0.05,
+    "materials": {"floor": {"rho": [0.7, 0.6, 0.5], "rho_r": 0.3},
+                  "glass": {"rho_r": 1, "rho_t": [1, 0.9, 0.8], "eta": 1.5},
+                  "gold": {"rho_r": [0.9, 0.7, 0.3], "rho_s": 0.5, "p": 20}},
+    "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+               {"type": "sphere", "center": [-0.3, 1, 0], "radius": 0.6, "material": "glass"},
+               {"type": "quad", "corner": [0.4, 0.2, -0.5], "edge1": [0.8, 0, 0], "edge2": [0, 1.2, 0],
+                "material": "gold"}],
+    "lights": [{"type": "point", "position": [2, 4, 3], "power": 200}],
+}
+
+
+@pytest.fixture
+def chunk(monkeypatch):
+    """Render with a given chunk size: ``chunk(n)`` makes every plan use ``n`` rays per chunk."""
+    make = R.make_plan
+
+    def use(n):
+        monkeypatch.setattr(R, "make_plan", lambda *a, **k: dataclasses.replace(make(*a, **k), chunk=n))
+    return use
+
+
+@pytest.mark.parametrize("branching", ["wavefront", "tree", "sample"])
+def test_chunked_levels_render_the_same_image(chunk, branching):
+    scene = jaxrt.scene_from_dict(GLASS)
+    chunk(-1)
+    whole, info = jaxrt.render(scene, branching=branching, return_info=True)
+    whole = np.asarray(whole)
+    assert whole.max() > 0.05 and float(info["dropped_weight"]) == 0.0
+    for n in (7, 64, 200):  # not dividing the level sizes: the last chunk is partial
+        chunk(n)
+        image, info = jaxrt.render(scene, branching=branching, return_info=True)
+        np.testing.assert_allclose(np.asarray(image), whole, rtol=1e-12, atol=1e-14)
+        assert float(info["dropped_weight"]) == 0.0
+
+
+def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
+    scene = jaxrt.scene_from_dict(GLASS)
+    paths = ("glass.eta", "glass.rho_t", "floor.rho", "gold.rho_r", "gold.p")
+    p0 = {k: jnp.asarray(scene.params[k]) for k in paths}
+
+    def loss(p):
+        return jnp.sum(jaxrt.render(scene, p) ** 2)
+
+    chunk(-1)
+    g_whole = jax.grad(loss)(p0)
+    chunk(16)
+    g_chunk = jax.grad(loss)(p0)
+    for k in paths:
+        np.testing.assert_allclose(np.asarray(g_chunk[k]), np.asarray(g_whole[k]), rtol=1e-10, atol=1e-12)
+        assert np.all(np.isfinite(np.asarray(g_chunk[k])))
+    # against finite differences (eta left out: it moves refracted rays across edges)
+    smooth = {k: v for k, v in p0.items() if k != "glass.eta"}
+    check_grads(loss, (smooth,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+
+
+def test_chunks_without_live_rays_compute_nothing():
+    """Every chunk that holds a live ray runs the level, and no other chunk does."""
+    n, chunk, live = 1000, 64, 300
+    alive = np.zeros(n, bool)
+    alive[:live] = True  # compacted: the live rays first
+    rays = I.Rays(jnp.zeros((n, 3)), jnp.ones((n, 3)) / np.sqrt(3), jnp.ones((n, 3)),
+                  jnp.arange(n, dtype=jnp.int32), jnp.asarray(alive))
+    calls = []
+
+    def level(r):
+        jax.debug.callback(lambda a: calls.append(int(np.sum(a))), r.alive)
+        contrib = jnp.where(r.alive[:, None], r.w * 2.0, 0.0)
+        return contrib, I.Branches(r.o, r.sample, (r.d,), (r.w,), (r.alive,))
+
+    contrib, br = jax.jit(lambda r: I._chunked(level, r, chunk))(rays)
+    jax.effects_barrier()
+    assert len(calls) == -(-live // chunk)  # 5 chunks of 16 hold live rays
+    assert sum(calls) == live
+    np.testing.assert_array_equal(np.asarray(contrib)[:live], 2.0)
+    np.testing.assert_array_equal(np.asarray(contrib)[live:], 0.0)
+    np.testing.assert_array_equal(np.asarray(br.alive[0]), alive)
+    assert contrib.shape == (n, 3) and br.o.shape == (n, 3)
+
+
+def test_compaction_keeps_order_interleaves_branches_and_reports_what_does_not_fit():
+    n = 6
+    alive_r = np.array([1, 0, 1, 1, 0, 0], bool)
+    alive_t = np.array([1, 1, 0, 1, 0, 1], bool)
+    o = jnp.arange(n * 3, dtype=jnp.float64).reshape(n, 3)
+    d_r, d_t = o + 100, o + 200
+    w_r, w_t = jnp.full((n, 3), 0.5), jnp.full((n, 3), 0.25)
+    br = I.Branches(o, jnp.arange(n, dtype=jnp.int32) + 10, (d_r, d_t), (w_r, w_t),
+                    (jnp.asarray(alive_r), jnp.asarray(alive_t)))
+    order = [(0, 0), (0, 1), (1, 1), (2, 0), (3, 0), (3, 1), (5, 1)]  # (parent, branch), interleaved
+    out, dropped = I._compact(br, 10)
+    assert float(dropped) == 0.0
+    np.testing.assert_array_equal(np.asarray(out.alive), [True] * 7 + [False] * 3)
+    np.testing.assert_array_equal(np.asarray(out.sample)[:7], [10 + p for p, _ in order])
+    np.testing.assert_array_equal(np.asarray(out.o)[:7], np.asarray(o)[[p for p, _ in order]])
+    np.testing.assert_array_equal(np.asarray(out.d)[:7], [np.asarray((d_r, d_t)[b])[p] for p, b in order])
+    np.testing.assert_array_equal(np.asarray(out.w)[:7, 0], [(0.5, 0.25)[b] for _, b in order])
+    small, dropped = I._compact(br, 4)  # the last three live rays do not fit: 0.5 + 0.25 + 0.25
+    np.testing.assert_array_equal(np.asarray(small.sample), [10 + p for p, _ in order[:4]])
+    assert np.asarray(small.alive).all()
+    np.testing.assert_allclose(float(dropped), 1.0)
