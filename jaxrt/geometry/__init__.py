@@ -80,16 +80,20 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
 
 
 def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Array, " N"]:
-    """Whether any surface meets the open segment ``(tmin, tmax)`` of each ray."""
-    if geom.patches is None or _patch.resolve(geom.patches, accel) == "brute":
-        return closest_hit(geom, o, d, tmin).t < tmax
+    """Whether any surface meets the open segment ``(tmin, tmax)`` of each ray: the same
+    intersection tests as :func:`closest_hit`, with no nearest hit to pick (any blocker will do).
+    ``tmin`` and ``tmax``: scalars or one per ray."""
     # the search is not differentiated: nothing with a tangent (tmax = the distance to a light moves
     # with the hit point) may reach Embree's pure_callback, which has no JVP
     o, d, tmin, tmax = jax.lax.stop_gradient((o, d, tmin, tmax))
     geom = jax.lax.stop_gradient(geom)
-    blocked = _patch.occluded(geom.patches, o, d, tmin, tmax, accel)  # any hit: stops at the first blocker
-    if geom.spheres is not None or geom.planes is not None:
-        blocked = blocked | (closest_hit(Geometry(geom.spheres, geom.planes, None), o, d, tmin).t < tmax)
+    blocked = jnp.zeros(o.shape[:1], bool)
+    if geom.spheres is not None:
+        blocked = blocked | _sphere.blocks(geom.spheres, o, d, tmin, tmax)
+    if geom.planes is not None:
+        blocked = blocked | _plane.blocks(geom.planes, o, d, tmin, tmax)
+    if geom.patches is not None:
+        blocked = blocked | _patch.occluded(geom.patches, o, d, tmin, tmax, accel)
     return checkpoint_name(blocked, SEARCH)
 
 

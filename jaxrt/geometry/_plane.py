@@ -31,6 +31,13 @@ def search(planes: Planes, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin:
     return jnp.min(t, axis=1), jnp.argmin(t, axis=1)
 
 
+def blocks(planes: Planes, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin, tmax):
+    """Whether a plane meets the open segment ``(tmin, tmax)`` of each ray."""
+    t, denom = _t(planes.point[None], planes.normal[None], o[:, None], d[:, None])
+    lo, hi = jnp.asarray(tmin)[..., None], jnp.asarray(tmax)[..., None]
+    return jnp.any((denom != 0) & (t > lo) & (t < hi), axis=1)
+
+
 def rebuild(planes: Planes, idx: Int[Array, " N"], o, d):
     n = planes.normal[idx]
     t, _ = _t(planes.point[idx], n, o, d)

@@ -46,6 +46,15 @@ def search(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     return jnp.min(t, axis=1), idx, jnp.any(far & chosen, axis=1)
 
 
+def blocks(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin, tmax):
+    """Whether a sphere meets the open segment ``(tmin, tmax)`` of each ray: the same roots as
+    :func:`search`, with no nearest hit to find (a shadow ray asks only this)."""
+    t0, t1, ok = _roots(spheres.center[None], spheres.radius[None], o[:, None], d[:, None])
+    lo, hi = jnp.asarray(tmin)[..., None], jnp.asarray(tmax)[..., None]
+    inside = lambda t: (t > lo) & (t < hi)
+    return jnp.any(ok & (inside(t0) | inside(t1)), axis=1)
+
+
 def rebuild(spheres: Spheres, idx: Int[Array, " N"], far: Bool[Array, " N"], o, d):
     """Differentiable ``(t, geometric normal)`` of the chosen sphere's chosen root."""
     c = spheres.center[idx]
