@@ -186,7 +186,7 @@ def _compact(br: Branches, capacity: int):
     alive = jnp.stack(br.alive, axis=1).reshape(-1)  # interleaved
     pos = jax.lax.associative_scan(jnp.add, alive.astype(jnp.int32)) - 1  # slot of each live ray
     src = jnp.zeros((capacity,), jnp.int32).at[jnp.where(alive, pos, capacity)].set(
-        jnp.arange(k * n, dtype=jnp.int32), mode="drop", unique_indices=True)
+        jnp.arange(k * n, dtype=jnp.int32), mode="drop")  # the dead all go to one dropped index
     parent, which = src // k, src % k
 
     def take(parts):
