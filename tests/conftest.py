@@ -1,5 +1,6 @@
 """Tests run in float64 (as optimistix's do); float32 checks use ``jax.enable_x64(False)``."""
 
+import gc
 import os
 
 import jax
@@ -8,6 +9,17 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop every compiled program after each test module. Each XLA:CPU executable keeps its
+    machine code in memory mappings of its own; the whole suite in one process compiles
+    thousands of programs, and without this their mappings pass Linux's default
+    ``vm.max_map_count`` (65530), where the next compilation dies with a segmentation fault."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture
