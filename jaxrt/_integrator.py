@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading
-from ._math import V3, dot, materialize, normalize, scale, take, uniform_at, where
+from ._math import V3, dot, materialize, normalize, scale, select, take, uniform_at, where
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
 
@@ -112,20 +112,35 @@ class Materials(NamedTuple):
     eta: jnp.ndarray  # (M,)
 
 
-def _local(plan: Plan, scene, mats: Materials, params, surf, hit_n, v, eps):
-    """Ambient, Lambert and Phong at the hits (shadow rays included)."""
-    m = surf.material
-    rho = take(mats.rho, m)
+def _at_hits(plan: Plan, mats: Materials, m) -> Materials:
+    """The material parameters of each ray's hit (the fields the plan uses; the others ``None``),
+    read once per level and materialized: every shading term of every channel reads them, and
+    the fusions that would each recompute the table lookup stop at them."""
+    branch = plan.mirror or plan.refract
+    return materialize(Materials(
+        rho=take(mats.rho, m) if plan.ambient or plan.diffuse else None,
+        rho_s=take(mats.rho_s, m) if plan.phong else None,
+        p=take(mats.p, m) if plan.phong else None,
+        rho_r=take(mats.rho_r, m) if branch and plan.mirror else None,
+        rho_t=take(mats.rho_t, m) if branch and plan.refract else None,
+        eta=take(mats.eta, m) if branch else None,
+    ))
+
+
+def _local(plan: Plan, scene, at: Materials, params, surf, hit_n, v, eps):
+    """Ambient, Lambert and Phong at the hits (shadow rays included); ``at``: the hits'
+    material parameters (:func:`_at_hits`)."""
+    rho = at.rho
     zero = jnp.zeros_like(surf.t)
     out = V3(zero, zero, zero)
     if plan.ambient:
         out = out + _shading.ambient(rho, V3.of(params["ambient"]))
     if not (plan.diffuse or plan.phong):
         return out
-    rho_s, p = take(mats.rho_s, m), take(mats.p, m)
+    rho_s, p = at.rho_s, at.p
     for inc in _lights.incident(scene.lights, params, surf.x):
         blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps, plan.accel)
-        vis = jnp.where(blocked, 0.0, 1.0)
+        vis = select(blocked, 0.0, 1.0)
         if plan.diffuse:
             out = out + _shading.lambert(rho, inc.li, hit_n, inc.l) * vis
         if plan.phong:
@@ -140,32 +155,33 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     missed = hit.kind == MISS
     v = -rays.d
     inside = dot(surf.ng, rays.d) > 0  # the ray arrives from the shape's inside
-    sign = jnp.where(inside, -1.0, 1.0)
+    sign = select(inside, -1.0, 1.0)
     ng = surf.ng * sign
     n = where(dot(surf.ns, ng) < 0, -surf.ns, surf.ns)
-    local = _local(plan, scene, mats, params, surf, n, v, eps)
+    at = _at_hits(plan, mats, surf.material)
+    local = _local(plan, scene, at, params, surf, n, v, eps)
     radiance = where(missed, V3.of(params["background"]), local)
     contrib = where(rays.alive, rays.w * radiance, 0.0)
     if depth >= plan.max_depth or not (plan.mirror or plan.refract):
         return contrib, None
     m = surf.material
     live = rays.alive & ~missed
-    eta = take(mats.eta, m)
-    eta1 = jnp.where(inside, eta, 1.0)
-    eta2 = jnp.where(inside, 1.0, eta)
+    eta = at.eta
+    eta1 = select(inside, eta, 1.0)
+    eta2 = select(inside, 1.0, eta)
     cos1 = dot(n, v)
     if plan.uses_fresnel:
         modes = np.array([{"none": 0, "exact": 1, "schlick": 2}[f] for f in plan.fresnel], np.int32)
         mode = take(modes, m)
         f = jnp.zeros_like(cos1)
         if "exact" in plan.fresnel:
-            f = jnp.where(mode == 1, fresnel_exact(cos1, eta1, eta2), f)
+            f = select(mode == 1, fresnel_exact(cos1, eta1, eta2), f)
         if "schlick" in plan.fresnel:
-            f = jnp.where(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
+            f = select(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
         fres = mode != 0
     ds, ws, oks = [], [], []
     if plan.mirror:
-        w_r = take(mats.rho_r, m)
+        w_r = at.rho_r
         if plan.uses_fresnel:
             w_r = where(fres, w_r * f, w_r)
         ok = live & take(np.array(plan.can_reflect), m)
@@ -174,7 +190,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         oks.append(ok)
     if plan.refract:
         t, tir = refract(v, n, eta1 / eta2)
-        w_t = take(mats.rho_t, m)
+        w_t = at.rho_t
         if plan.uses_fresnel:
             w_t = where(fres, w_t * (1.0 - f), w_t)
         ok = live & ~tir & take(np.array(plan.can_refract), m)
@@ -194,7 +210,7 @@ def _compact(br: Branches, capacity: int):
     k, n = len(br.d), br.o.shape[0]
     alive = jnp.stack(br.alive, axis=1).reshape(-1)  # interleaved
     pos = jax.lax.associative_scan(jnp.add, alive.astype(jnp.int32)) - 1  # slot of each live ray
-    src = jnp.zeros((capacity,), jnp.int32).at[jnp.where(alive, pos, capacity)].set(
+    src = jnp.zeros((capacity,), jnp.int32).at[select(alive, pos, capacity)].set(
         jnp.arange(k * n, dtype=jnp.int32), mode="drop")  # the dead all go to one dropped index
     parent, which = src // k, src % k
 
@@ -207,7 +223,7 @@ def _compact(br: Branches, capacity: int):
     out = Rays(br.o[parent], take(br.d), take(br.w), br.sample[parent], jnp.arange(capacity) <= pos[-1])
     lost = (alive & (pos >= capacity)).reshape(n, k)
     w = [jax.lax.stop_gradient(x.x + x.y + x.z) / 3.0 for x in br.w]  # mean over channels
-    dropped = sum(jnp.sum(jnp.where(lost[:, j], w[j], 0.0)) for j in range(k))
+    dropped = sum(jnp.sum(select(lost[:, j], w[j], 0.0)) for j in range(k))
     return out, dropped
 
 
@@ -215,16 +231,16 @@ def _sample_branch(br: Branches, key, offset) -> Branches:
     """One branch per ray, chosen with probability proportional to its mean weight."""
     (d_r, d_t), (w_r, w_t), (ok_r, ok_t) = br.d, br.w, br.alive
     mean = lambda w: (w.x + w.y + w.z) / 3.0
-    a = jax.lax.stop_gradient(jnp.where(ok_r, mean(w_r), 0.0))
-    b = jax.lax.stop_gradient(jnp.where(ok_t, mean(w_t), 0.0))
+    a = jax.lax.stop_gradient(select(ok_r, mean(w_r), 0.0))
+    b = jax.lax.stop_gradient(select(ok_t, mean(w_t), 0.0))
     total = a + b
-    p_r = jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), 1.0)
+    p_r = select(total > 0, a / select(total > 0, total, 1.0), 1.0)
     u = uniform_at(key, br.sample + offset, (), p_r.dtype)  # per camera sample, not per batch slot
     take_r = u < p_r
-    prob = jnp.where(take_r, p_r, 1.0 - p_r)
-    inv = jnp.where(prob > 0, 1.0 / jnp.where(prob > 0, prob, 1.0), 0.0)
+    prob = select(take_r, p_r, 1.0 - p_r)
+    inv = select(prob > 0, 1.0 / select(prob > 0, prob, 1.0), 0.0)
     return Branches(br.o, br.sample, (where(take_r, d_r, d_t),), (where(take_r, w_r, w_t) * inv,),
-                    (jnp.where(take_r, ok_r, ok_t),))
+                    (select(take_r, ok_r, ok_t),))
 
 
 def _next_level(plan: Plan, br: Branches, key, offset, capacity: int):

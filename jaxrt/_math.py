@@ -44,7 +44,7 @@ class V3:
     def of(cls, a) -> "V3":
         """From an array whose last axis holds the components."""
         a = jnp.asarray(a)
-        return cls(a[..., 0], a[..., 1], a[..., 2])
+        return cls(*(jax.lax.index_in_dim(a, k, axis=a.ndim - 1, keepdims=False) for k in range(3)))
 
     def stack(self):
         """The array ``(..., 3)``."""
@@ -145,26 +145,73 @@ def _materialize_jvp(primals, tangents):
     return materialize(tree), dt
 
 
+def select(c, a, b):
+    """``jnp.where(c, a, b)`` staged as one ``select_n`` (and the broadcasts it needs).
+
+    ``jnp.where`` is a ``jit`` of its own: every call stages a nested program that tracing,
+    differentiation, rematerialization and lowering each walk again. A render has thousands of
+    selects (several per vector operation, per shape, per level), so this is the renderer's
+    ``where``: same promotion and broadcasting, fewer staged equations."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    c = jnp.asarray(c)
+    if c.dtype != bool:
+        c = c != 0
+    dt = jnp.result_type(a, b)
+    shape = jnp.broadcast_shapes(c.shape, a.shape, b.shape)
+
+    def fit(x, dt):
+        if x.dtype != dt:
+            x = jax.lax.convert_element_type(x, dt)
+        return x if x.shape == shape else jnp.broadcast_to(x, shape)
+
+    return jax.lax.select(fit(c, bool), fit(a, dt), fit(b, dt))
+
+
+def rows(table):
+    """The rows ``table[0], table[1], ...`` of an array (or of each component of a :class:`V3`,
+    as :class:`V3` rows), sliced in one operation."""
+    if isinstance(table, V3):
+        return [V3(*r) for r in zip(*(rows(c) for c in table))]
+    table = jnp.asarray(table)
+    n = table.shape[0]
+    if n == 0:
+        return []
+    return [jnp.reshape(r, table.shape[1:]) for r in jax.lax.split(table, (1,) * n)]
+
+
 TAKE_SELECT_MAX = 16  # tables up to this many rows are read by selects, larger ones by a gather
 
 
 def take(table, index):
-    """``table[index]`` (rows of an array, or of each component of a :class:`V3`).
+    """``table[index]`` (rows of an array, or of each component of a :class:`V3`); an index outside
+    the table reads its nearest row (a miss's ``-1`` reads row 0).
 
-    A table of a few rows (a scene's materials, spheres, planes, quads) is read by a chain of
-    selects, elementwise and fused into the consumer; XLA:CPU runs each gather as a loop of its
-    own, one per component and table."""
-    if isinstance(table, V3):
-        return table.map(lambda c: take(c, index))
-    table = jnp.asarray(table)
-    rows = table.shape[0]
-    if rows > TAKE_SELECT_MAX:
-        return table[index]
-    tail = (1,) * (table.ndim - 1)
-    out = jnp.broadcast_to(table[0], jnp.shape(index) + table.shape[1:])
-    for j in range(1, rows):
-        out = jnp.where(jnp.reshape(index == j, jnp.shape(index) + tail), table[j], out)
-    return out
+    A table of a few rows (a scene's materials, spheres, planes, quads) is read by one n-way
+    select (``lax.select_n``), elementwise and fused into the consumer; XLA:CPU runs each gather
+    as a loop of its own, one per component and table."""
+    comps = list(table) if isinstance(table, V3) else [jnp.asarray(table)]
+    n = comps[0].shape[0]
+    index = jnp.asarray(index)
+    if n > TAKE_SELECT_MAX:
+        index = jax.lax.clamp(jnp.asarray(0, index.dtype), index, jnp.asarray(n - 1, index.dtype))
+        out = [c[index] for c in comps]
+    elif n == 1:
+        out = [jnp.broadcast_to(c[0], index.shape + c.shape[1:]) for c in comps]
+    else:
+        which = jax.lax.clamp(jnp.int32(0), index.astype(jnp.int32), jnp.int32(n - 1))
+        if n == 2:
+            which = which == 1
+        out = []
+        for c in comps:
+            shape = index.shape + c.shape[1:]
+            w = which if c.ndim == 1 else jax.lax.broadcast_in_dim(which, shape, tuple(range(index.ndim)))
+            # each (1, ...) row broadcast straight to the output's shape (its leading 1 against
+            # the index's last axis): one equation per row
+            lead = (index.ndim - 1,) if index.ndim else ()
+            cases = [jax.lax.broadcast_in_dim(r, shape, lead + tuple(range(index.ndim, len(shape))))
+                     if index.ndim else jnp.reshape(r, shape) for r in jax.lax.split(c, (1,) * n)]
+            out.append(jax.lax.select_n(w, *cases))
+    return V3(*out) if isinstance(table, V3) else out[0]
 
 
 def dot(a, b):
@@ -202,20 +249,20 @@ def where(c, a, b):
     are vectors (:class:`V3` or arrays) or scalars."""
     if isinstance(a, V3) or isinstance(b, V3):
         a, b = (x if isinstance(x, V3) else V3(x, x, x) if jnp.ndim(x) == 0 else V3.of(x) for x in (a, b))
-        return V3(jnp.where(c, a.x, b.x), jnp.where(c, a.y, b.y), jnp.where(c, a.z, b.z))
-    return jnp.where(jnp.asarray(c)[..., None], a, b)
+        return V3(select(c, a.x, b.x), select(c, a.y, b.y), select(c, a.z, b.z))
+    return select(jnp.asarray(c)[..., None], a, b)
 
 
 def safe_sqrt(x):
     """``sqrt(max(x, 0))`` whose derivative is 0 (not inf or NaN) at and below 0."""
     pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    return select(pos, jnp.sqrt(select(pos, x, 1.0)), 0.0)
 
 
 def safe_div(a, b, fallback=0.0):
     """``a / b`` where ``b != 0``, ``fallback`` elsewhere, with finite gradients on both sides."""
     ok = b != 0
-    return jnp.where(ok, a / jnp.where(ok, b, 1.0), fallback)
+    return select(ok, a / select(ok, b, 1.0), fallback)
 
 
 def norm(v):
@@ -226,7 +273,7 @@ def normalize(v):
     """``v / |v|``; the zero vector maps to zero (with zero gradient)."""
     n2 = dot(v, v)
     ok = n2 > 0
-    return where(ok, scale(v, jax.lax.rsqrt(jnp.where(ok, n2, 1.0))), 0.0)
+    return where(ok, scale(v, jax.lax.rsqrt(select(ok, n2, 1.0))), 0.0)
 
 
 @jax.custom_jvp
@@ -237,8 +284,8 @@ def safe_pow(x, p):
     tiny ``x`` with a large ``p`` gives 0, not ``0 * inf``.
     """
     pos = x > 0
-    lx = jnp.log(jnp.where(pos, x, 1.0))
-    return jnp.where(pos, jnp.exp(p * lx), 0.0)
+    lx = jnp.log(select(pos, x, 1.0))
+    return select(pos, jnp.exp(p * lx), 0.0)
 
 
 @safe_pow.defjvp
@@ -246,13 +293,13 @@ def _safe_pow_jvp(primals, tangents):
     x, p = primals
     dx, dp = tangents
     pos = x > 0
-    xs = jnp.where(pos, x, 1.0)
+    xs = select(pos, x, 1.0)
     lx = jnp.log(xs)
-    y = jnp.where(pos, jnp.exp(p * lx), 0.0)
+    y = select(pos, jnp.exp(p * lx), 0.0)
     # d/dx: p x^(p-1) = p exp((p-1) log x); finite for every x > 0 and p > 0 that the
     # dtype can hold (it overflows to inf only for p < 1 at x below ~1e-38, where we clip).
     big = jnp.finfo(jnp.result_type(x)).max
-    dydx = jnp.where(pos, jnp.minimum(p * jnp.exp((p - 1.0) * lx), big), 0.0)
+    dydx = select(pos, jnp.minimum(p * jnp.exp((p - 1.0) * lx), big), 0.0)
     dydp = y * lx
     return y, dydx * dx + dydp * dp
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._math import dot, safe_div, safe_sqrt, scale, where
+from ._math import dot, safe_div, safe_sqrt, scale, select, where
 
 
 def reflect(v, n):
@@ -64,7 +64,7 @@ def fresnel_exact(cos1, eta1, eta2):
     r_par = safe_div(eta2 * cos1 - eta1 * cos2, eta2 * cos1 + eta1 * cos2, 1.0)
     r_perp = safe_div(eta1 * cos1 - eta2 * cos2, eta1 * cos1 + eta2 * cos2, 1.0)
     f = 0.5 * (r_par * r_par + r_perp * r_perp)
-    return jnp.where(tir, 1.0, f)
+    return select(tir, 1.0, f)
 
 
 def fresnel_schlick(cos1, eta1, eta2):
@@ -74,7 +74,7 @@ def fresnel_schlick(cos1, eta1, eta2):
     k = refract_cos2_sq(cos1, ratio)
     tir = k < 0
     cos2 = safe_sqrt(k)
-    cos = jnp.where(eta1 <= eta2, cos1, cos2)
+    cos = select(eta1 <= eta2, cos1, cos2)
     r0 = jnp.square((eta1 - eta2) / (eta1 + eta2))
     f = r0 + (1.0 - r0) * (1.0 - cos) ** 5
-    return jnp.where(tir, 1.0, f)
+    return select(tir, 1.0, f)

@@ -6,7 +6,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._math import dot, safe_pow, scale
+from ._math import dot, safe_pow, scale, select
 from ._optics import reflect
 
 
@@ -23,5 +23,5 @@ def lambert(rho, li, n, l):
 def phong(rho_s, p, li, n, l, v):
     """``rho_s L_i max(0, v.r_l)^p`` for ``n.l > 0``, else 0, with ``r_l = 2 n (n.l) - l``."""
     cos = dot(v, reflect(l, n))
-    lobe = jnp.where(dot(n, l) > 0, safe_pow(jnp.maximum(cos, 0.0), p), 0.0)
+    lobe = select(dot(n, l) > 0, safe_pow(jnp.maximum(cos, 0.0), p), 0.0)
     return scale(rho_s * li, lobe)

@@ -1,5 +1,6 @@
-"""The building blocks of ``jaxrt._math``: V3 (vectors as components), ``materialize`` and the
-counter-based ``uniform_at``."""
+"""The building blocks of ``jaxrt._math``: V3 (vectors as components), ``select``, ``take`` and
+``rows`` (few-equation selects and small-table lookups), ``materialize`` and the counter-based
+``uniform_at``."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +9,8 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxrt._camera import camera_rays, offsets
-from jaxrt._math import V3, as_v3, cross, dot, materialize, normalize, scale, uniform_at, where
+from jaxrt._math import (TAKE_SELECT_MAX, V3, as_v3, cross, dot, materialize, normalize, rows, scale, select, take,
+                         uniform_at, where)
 from jaxrt._optics import reflect, refract
 from jaxrt._shading import lambert, phong
 
@@ -59,6 +61,46 @@ def test_shading_and_optics_give_the_same_values_on_v3_and_on_arrays():
     for arrays, comps in pairs:
         np.testing.assert_allclose(comps.stack(), arrays, rtol=1e-12, atol=1e-14)
     np.testing.assert_array_equal(refract(v, n, ratio)[1], refract(V3.of(v), V3.of(n), ratio)[1])
+
+
+@pytest.mark.parametrize("x64", [False, True])
+def test_select_equals_jnp_where_in_value_dtype_and_gradient(x64):
+    with jax.enable_x64(x64):
+        x = jnp.asarray(A[:, 0])
+        c = x > 0
+        cases = [(c, x, 0.0), (c, 1.0, x), (c, -1.0, 1.0), (c, x, jnp.inf), (c[:, None], jnp.asarray(A), 0.0),
+                 (c, jnp.arange(50), 7), (c, x.astype(jnp.float32), x), (jnp.asarray(True), x, 2 * x),
+                 (c.astype(jnp.int32), x, -x), (c, c, ~c)]
+        for args in cases:
+            want, got = jnp.where(*args), select(*args)
+            assert got.shape == want.shape and got.dtype == want.dtype, args
+            np.testing.assert_array_equal(got, want)
+        f = lambda x: jnp.sum(select(x > 0, jnp.sin(x), x * x) * select(x < 1, 2.0, x))
+        g = lambda x: jnp.sum(jnp.where(x > 0, jnp.sin(x), x * x) * jnp.where(x < 1, 2.0, x))
+        np.testing.assert_allclose(jax.grad(f)(x), jax.grad(g)(x), rtol=1e-6)
+        # one select_n, no nested jit
+        eqns = jax.make_jaxpr(lambda x: select(x > 0, x, 0.0))(x).jaxpr.eqns
+        assert [e.primitive.name for e in eqns if e.primitive.name in ("select_n", "jit", "pjit")] == ["select_n"]
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, TAKE_SELECT_MAX, TAKE_SELECT_MAX + 1])
+def test_take_reads_rows_like_indexing_and_rows_splits_them(n):
+    table = RNG.normal(size=(n, 3))
+    index = RNG.integers(-1, n + 1, size=(7, 11))  # -1 and n: outside, read the nearest row
+    want = table[np.clip(index, 0, n - 1)]
+    np.testing.assert_array_equal(take(jnp.asarray(table), index), want)  # (R, 3) array
+    v = take(V3.of(table), jnp.asarray(index))  # V3 of (R,) tables
+    np.testing.assert_array_equal(v.stack(), want)
+    np.testing.assert_array_equal(take(jnp.asarray(table[:, 0]), 3 % n), table[3 % n, 0])  # scalar index
+    np.testing.assert_array_equal(take(np.arange(n) > 0, index), (np.clip(index, 0, n - 1) > 0))  # bools
+    assert [np.asarray(r).tolist() for r in rows(jnp.asarray(table))] == table.tolist()
+    np.testing.assert_array_equal(np.stack([r.stack() for r in rows(V3.of(table))]), np.asarray(V3.of(table).stack()))
+    # the gradient of a lookup sums each row's cotangents (the gather's, whichever route)
+    w = jnp.asarray(RNG.normal(size=(7, 11)))
+    g = jax.grad(lambda t: jnp.sum(take(t, index) * w[..., None]))(jnp.asarray(table))
+    want_g = np.zeros((n, 3))
+    np.add.at(want_g, np.clip(index, 0, n - 1), np.asarray(w)[..., None] * np.ones(3))
+    np.testing.assert_allclose(g, want_g, rtol=1e-5, atol=1e-5)
 
 
 def test_materialize_is_the_identity_in_value_and_in_both_derivatives():

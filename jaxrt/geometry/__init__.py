@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from .._math import V3, as_v3, dot, materialize, take, where
+from .._math import V3, as_v3, dot, materialize, select, take, where
 from . import _patch, _plane, _sphere
 from ._patch import Patches
 from ._plane import Planes
@@ -64,16 +64,16 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
     if geom.spheres is not None:
         ts, i, f = _sphere.search(geom.spheres, o, d, tmin)
         better = ts < t
-        t, kind = jnp.where(better, ts, t), jnp.where(better, SPHERE, kind)
-        index, far = jnp.where(better, i, index), jnp.where(better, f, far)
+        t, kind = select(better, ts, t), select(better, SPHERE, kind)
+        index, far = select(better, i, index), select(better, f, far)
     if geom.planes is not None:
         tp, i = _plane.search(geom.planes, o, d, tmin)
         better = tp < t
-        t, kind, index = jnp.where(better, tp, t), jnp.where(better, PLANE, kind), jnp.where(better, i, index)
+        t, kind, index = select(better, tp, t), select(better, PLANE, kind), select(better, i, index)
     if geom.patches is not None:
         tt, i = _patch.search(geom.patches, o, d, tmin, accel)
         better = tt < t
-        t, kind, index = jnp.where(better, tt, t), jnp.where(better, PATCH, kind), jnp.where(better, i, index)
+        t, kind, index = select(better, tt, t), select(better, PATCH, kind), select(better, i, index)
     # named, so a checkpointed level keeps the search's result for its backward pass instead of
     # searching again (``SEARCH``; ``jaxrt._integrator``)
     # materialized: each consumer would otherwise recompute the whole search (``materialize``)
@@ -125,12 +125,12 @@ def surface(geom: Geometry, hit: Hit, o, d) -> Surface:
         if first:  # the first kind fills every slot (the others overwrite theirs)
             t, ng, ns, mat, first = tk, gk, sk, mk, False
         else:
-            t, ng, ns, mat = jnp.where(sel, tk, t), where(sel, gk, ng), where(sel, sk, ns), jnp.where(sel, mk, mat)
+            t, ng, ns, mat = select(sel, tk, t), where(sel, gk, ng), where(sel, sk, ns), select(sel, mk, mat)
 
     if geom.spheres is not None:
         sp = geom.spheres
         sel = hit.kind == SPHERE
-        i = jnp.where(sel, hit.index, 0)
+        i = select(sel, hit.index, 0)
         c, r = take(V3.of(sp.center), i), take(sp.radius, i)
         zero = jnp.zeros_like(r)
         oo, dd = pick(sel, o, d, c + V3(zero, zero, 2.0 * r), V3(zero, zero, zero - 1.0))
@@ -139,14 +139,14 @@ def surface(geom: Geometry, hit: Hit, o, d) -> Surface:
     if geom.planes is not None:
         pl = geom.planes
         sel = hit.kind == PLANE
-        i = jnp.where(sel, hit.index, 0)
+        i = select(sel, hit.index, 0)
         oo, dd = pick(sel, o, d, *_probe(take(V3.of(pl.point), i), take(V3.of(pl.normal), i)))
         tk, nk = _plane.rebuild(pl, i, oo, dd)
         put(sel, tk, nk, nk, take(pl.material, i))
     if geom.patches is not None:
         pa = geom.patches
         sel = hit.kind == PATCH
-        i = jnp.where(sel, hit.index, 0)
+        i = select(sel, hit.index, 0)
         centroid = take(V3.of(pa.v0 + (pa.e1 + pa.e2) / 3.0), i)  # per patch, then gathered per ray
         oo, dd = pick(sel, o, d, *_probe(centroid, take(V3.of(pa.normals[:, 0]), i)))
         tk, gk, sk = _patch.rebuild(pa, i, oo, dd)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .._math import V3, as_v3, cross, dot, normalize, safe_div, take, where
+from .._math import V3, as_v3, cross, dot, normalize, rows, safe_div, select, take, where
 from . import _bvh, _embree
 from ._sphere import UNROLL
 
@@ -134,13 +134,13 @@ def _crosses(det, e1e1, e2e2):
 def _inside(u, v, quad):
     tri = (u >= 0) & (v >= 0) & (u + v <= 1)
     qd = (u >= 0) & (v >= 0) & (u <= 1) & (v <= 1)
-    return jnp.where(quad, qd, tri)
+    return select(quad, qd, tri)
 
 
 def _search_block(v0, e1, e2, quad, o, d, tmin):
     t, u, v, det = _mt(v0[None], e1[None], e2[None], o[:, None], d[:, None])
     hit = _crosses(det, dot(e1, e1)[None], dot(e2, e2)[None]) & _inside(u, v, quad[None]) & (t > tmin)
-    t = jnp.where(hit, t, jnp.inf)
+    t = select(hit, t, jnp.inf)
     idx = jnp.argmin(t, axis=1)
     return jnp.take_along_axis(t, idx[:, None], axis=1)[:, 0], idx
 
@@ -148,12 +148,13 @@ def _search_block(v0, e1, e2, quad, o, d, tmin):
 def _each(patches: Patches, o: V3, d: V3, tmin):
     """``t`` per patch (``inf`` where it is not hit beyond ``tmin``), one patch at a time: every
     step elementwise over the rays."""
-    v0, e1, e2 = V3.of(patches.v0), V3.of(patches.e1), V3.of(patches.e2)
+    v0, e1, e2 = (rows(V3.of(a)) for a in (patches.v0, patches.e1, patches.e2))
+    quad = rows(patches.quad)
     out = []
     for k in range(patches.count):
         t, u, v, det = _mt(v0[k], e1[k], e2[k], o, d)
-        hit = _crosses(det, dot(e1[k], e1[k]), dot(e2[k], e2[k])) & _inside(u, v, patches.quad[k]) & (t > tmin)
-        out.append(jnp.where(hit, t, jnp.inf))
+        hit = _crosses(det, dot(e1[k], e1[k]), dot(e2[k], e2[k])) & _inside(u, v, quad[k]) & (t > tmin)
+        out.append(select(hit, t, jnp.inf))
     return out
 
 
@@ -167,7 +168,7 @@ def _brute(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
                 t, idx = tk, jnp.zeros(tk.shape, jnp.int32)
                 continue
             better = tk < t
-            t, idx = jnp.where(better, tk, t), jnp.where(better, k, idx)
+            t, idx = select(better, tk, t), select(better, k, idx)
         return t, idx
     if n <= BLOCK:
         return _search_block(patches.v0, patches.e1, patches.e2, patches.quad, o, d, tmin)
@@ -187,7 +188,7 @@ def _brute(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
         v0, e1, e2, quad, base = x
         t, i = _search_block(v0, e1, e2, quad, o, d, tmin)
         better = t < tb
-        return (jnp.where(better, t, tb), jnp.where(better, (i + base).astype(ib.dtype), ib)), None
+        return (select(better, t, tb), select(better, (i + base).astype(ib.dtype), ib)), None
 
     init = (jnp.full(o.shape[:1], jnp.inf, o.dtype), jnp.zeros(o.shape[:1], jnp.int32))
     (tb, ib), _ = jax.lax.scan(step, init, xs)
@@ -211,7 +212,7 @@ def _hit_columns(quads: bool):
         t = (bx * qx + by * qy + bz * qz) * inv
         inside = _inside(u, v, q > 0.5) if quads else (u >= 0) & (v >= 0) & (u + v <= 1)
         crosses = _crosses(det, ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz)
-        return jnp.where(crosses & inside & (t > tmin), t, jnp.inf)
+        return select(crosses & inside & (t > tmin), t, jnp.inf)
 
     return hit
 
@@ -238,17 +239,17 @@ def _embree_first(patches: Patches, o, d, tmin, tmax):
         found = idx >= 0
         good = found & _crosses(det, dot(e1, e1), dot(e2, e2)) & (t > tmin) & (t < tmax)
         again = found & ~good & ~(t >= tmax)  # met at or before tmin
-        return jnp.where(good, t, jnp.inf), jnp.where(good, idx, -1), again, j
+        return select(good, t, jnp.inf), select(good, idx, -1), again, j
 
     t, idx, again, j = check(_embree.ask(patches.key, o, d, tmin, tmax))
 
     def retry(state):
         t, idx, again, j, off, k = state
         nrm = normalize(cross(patches.e1[j], patches.e2[j]))
-        side = jnp.where(dot(nrm, d) < 0, -1.0, 1.0)
-        off = off + jnp.where(again, side * nudge, 0.0)[:, None] * nrm
+        side = select(dot(nrm, d) < 0, -1.0, 1.0)
+        off = off + select(again, side * nudge, 0.0)[:, None] * nrm
         t2, idx2, again2, j2 = check(_embree.ask(patches.key, o + off, d, tmin, tmax, again))
-        keep = lambda a, b: jnp.where(again, a, b)
+        keep = lambda a, b: select(again, a, b)
         return keep(t2, t), keep(idx2, idx), again & again2, keep(j2, j), off, k + 1
 
     state = (t, idx, again, j, jnp.zeros_like(o), 0)

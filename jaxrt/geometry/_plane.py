@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .._math import V3, as_v3, dot, safe_div, take
+from .._math import V3, as_v3, dot, rows, safe_div, select, take
 from ._sphere import UNROLL
 
 
@@ -28,7 +28,7 @@ def _t(point, normal, o, d):
 
 def _each(planes: Planes, o, d):
     """``(t, denom)`` per plane (rays as components), one plane at a time."""
-    p, n = V3.of(planes.point), V3.of(planes.normal)
+    p, n = rows(V3.of(planes.point)), rows(V3.of(planes.normal))
     return [_t(p[k], n[k], o, d) for k in range(planes.count)]
 
 
@@ -37,16 +37,16 @@ def search(planes: Planes, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin:
     if planes.count <= UNROLL:
         t, idx = None, None
         for k, (tk, denom) in enumerate(_each(planes, o, d)):
-            tk = jnp.where((denom != 0) & (tk > tmin), tk, jnp.inf)
+            tk = select((denom != 0) & (tk > tmin), tk, jnp.inf)
             if t is None:
                 t, idx = tk, jnp.zeros(tk.shape, jnp.int32)
                 continue
             better = tk < t
-            t, idx = jnp.where(better, tk, t), jnp.where(better, k, idx)
+            t, idx = select(better, tk, t), select(better, k, idx)
         return t, idx
     d = d.map(lambda a: jnp.broadcast_to(a, o.shape))  # a directional light's shadow rays share one d
     t, denom = _t(V3.of(planes.point)[None], V3.of(planes.normal)[None], o[:, None], d[:, None])
-    t = jnp.where((denom != 0) & (t > tmin), t, jnp.inf)
+    t = select((denom != 0) & (t > tmin), t, jnp.inf)
     return jnp.min(t, axis=1), jnp.argmin(t, axis=1)
 
 
@@ -71,4 +71,4 @@ def rebuild(planes: Planes, idx: Int[Array, " N"], o, d):
     o, d = as_v3(o), as_v3(d)
     n = take(V3.of(planes.normal), idx)
     t, _ = _t(take(V3.of(planes.point), idx), n, o, d)
-    return jnp.where(jnp.isfinite(t), t, 0.0), (n.stack() if arrays else n)
+    return select(jnp.isfinite(t), t, 0.0), (n.stack() if arrays else n)

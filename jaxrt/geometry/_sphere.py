@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .._math import V3, as_v3, dot, safe_sqrt, scale, take
+from .._math import V3, as_v3, dot, rows, safe_sqrt, scale, select, take
 
 UNROLL = 16  # up to this many shapes are tested one after the other (elementwise), more as (N, S) arrays
 
@@ -49,23 +49,23 @@ def search(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     ``o``, ``d``: :class:`~jaxrt._math.V3` or ``(N, 3)`` arrays."""
     o, d = as_v3(o), as_v3(d)
     if spheres.count <= UNROLL:  # one sphere at a time: every step elementwise over the rays
-        c, r = V3.of(spheres.center), spheres.radius
+        c, r = rows(V3.of(spheres.center)), rows(spheres.radius)
         t, idx, far = None, None, None
         for k in range(spheres.count):
             t0, t1, ok = _roots(c[k], r[k], o, d)
             near = ok & (t0 > tmin)
             fk = ok & ~near & (t1 > tmin)
-            tk = jnp.where(near, t0, jnp.where(fk, t1, jnp.inf))
+            tk = select(near, t0, select(fk, t1, jnp.inf))
             if t is None:
                 t, idx, far = tk, jnp.zeros(tk.shape, jnp.int32), fk
                 continue
             better = tk < t  # ties keep the lower index, as argmin does
-            t, idx, far = jnp.where(better, tk, t), jnp.where(better, k, idx), jnp.where(better, fk, far)
+            t, idx, far = select(better, tk, t), select(better, k, idx), select(better, fk, far)
         return t, idx, far
     t0, t1, ok = _pairs(spheres, o, d)
     near = ok & (t0 > tmin)
     far = ok & ~near & (t1 > tmin)
-    t = jnp.where(near, t0, jnp.where(far, t1, jnp.inf))
+    t = select(near, t0, select(far, t1, jnp.inf))
     idx = jnp.argmin(t, axis=1)
     chosen = jnp.arange(t.shape[1])[None, :] == idx[:, None]  # one-hot: no gather to compile
     return jnp.min(t, axis=1), idx, jnp.any(far & chosen, axis=1)
@@ -76,7 +76,7 @@ def blocks(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     :func:`search`, with no nearest hit to find (a shadow ray asks only this)."""
     o, d = as_v3(o), as_v3(d)
     if spheres.count <= UNROLL:
-        c, r = V3.of(spheres.center), spheres.radius
+        c, r = rows(V3.of(spheres.center)), rows(spheres.radius)
         inside = lambda t: (t > tmin) & (t < tmax)
         out = None
         for k in range(spheres.count):
@@ -98,7 +98,7 @@ def rebuild(spheres: Spheres, idx: Int[Array, " N"], far: Bool[Array, " N"], o, 
     c = take(V3.of(spheres.center), idx)
     r = take(spheres.radius, idx)
     t0, t1, _ = _roots(c, r, o, d)
-    t = jnp.where(far, t1, t0)
+    t = select(far, t1, t0)
     x = o + d * t
     n = (x - c) / r
     return t, (n.stack() if arrays else n)
