@@ -228,7 +228,11 @@ def _order(br: Branches, capacity: int):
     that did not fit."""
     k, n = len(br.d), br.o.shape[0]
     alive = jnp.stack(br.alive, axis=1).reshape(-1)  # interleaved
-    pos = jax.lax.associative_scan(jnp.add, alive.astype(jnp.int32)) - 1  # slot of each live ray
+    # slot of each live ray. ``cumsum`` (a reduce-window that XLA rewrites into a tree) runs as
+    # fast as ``lax.associative_scan`` on a level's candidates (measured 0.96-1.02x the render
+    # time) and compiles into a few kernels instead of ~50 slices and pads (depth-8 gradient:
+    # XLA's compile 6.9 -> 6.5 s)
+    pos = jnp.cumsum(alive.astype(jnp.int32)) - 1
     src = jnp.zeros((capacity,), jnp.int32).at[select(alive, pos, capacity)].set(
         jnp.arange(k * n, dtype=jnp.int32), mode="drop")  # the dead all go to one dropped index
     lost = (alive & (pos >= capacity)).reshape(n, k)
