@@ -36,14 +36,12 @@ three modes are the same exact computation.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero, zero_from_primal
 
 from . import _lights, _shading
 from ._math import V3, dot, materialize, normalize, scale, select, take, tangent_zero, uniform_at, where
@@ -215,10 +213,6 @@ class Pending(NamedTuple):
     br: Branches
     src: jnp.ndarray  # (capacity,) int32
     count: jnp.ndarray  # () int32, at most capacity
-    # (k * N,) int32: the slot of each candidate, ``capacity`` where it has none (dead or
-    # dropped); what a whole level's read differentiates with (:func:`_read`). ``None`` in the
-    # lazy program's carry, which is never differentiated.
-    dst: Optional[jnp.ndarray] = None
 
 
 def _order(br: Branches, capacity: int):
@@ -238,78 +232,31 @@ def _order(br: Branches, capacity: int):
     lost = (alive & (pos >= capacity)).reshape(n, k)
     w = [jax.lax.stop_gradient(x.x + x.y + x.z) / 3.0 for x in br.w]  # mean over channels
     dropped = sum(jnp.sum(select(lost[:, j], w[j], 0.0)) for j in range(k))
-    return Pending(br, src, jnp.minimum(pos[-1] + 1, capacity), select(alive, pos, capacity)), dropped
+    return Pending(br, src, jnp.minimum(pos[-1] + 1, capacity)), dropped
 
 
-def _pick(parts, parent, which):
-    """Candidate ``parent * k + which`` of a field given per branch (``parts``: ``k`` arrays)
-    or shared by the branches (one array)."""
-    out = parts[0][parent]
-    for j in range(1, len(parts)):
-        out = select(which == j, parts[j][parent], out)
-    return out
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _slots(k: int, fields, parent, which, dst):
-    """The candidates ``parent * k + which`` of each field (a tuple of ``k`` per-branch arrays,
-    or of one array the branches share): gathers.
-
-    Differentiated, the same map is written as what it also is, the scatter of each candidate
-    to its slot ``dst`` (``capacity``: none): its transpose is a gather of the slots'
-    cotangents at ``dst``, where the gathers' transpose would be a scatter-add over the
-    parents of every slot (on a CPU several times slower; it was a fifth of a gradient's
-    backward pass). Forward mode pays the scatter instead. A field whose tangent is a symbolic
-    zero keeps it."""
-    return tuple(_pick(f, parent, which) for f in fields)
-
-
-@functools.partial(_slots.defjvp, symbolic_zeros=True)
-def _slots_jvp(k, primals, tangents):
-    fields, parent, which, dst = primals
-    size = parent.shape[0]
-    out = _slots(k, fields, parent, which, dst)
-    # per branch: the slots of its candidates (one scatter each; no interleaved copy of the
-    # tangents, whose transpose would be a reduction over a minor axis of k)
-    to = [dst[j::k] for j in range(k)]
-    dots = []
-    for f, t, o in zip(fields, tangents[0], out):
-        if all(type(x) is SymbolicZero for x in t):
-            dots.append(zero_from_primal(o, symbolic_zeros=True))
-            continue
-        acc = jnp.zeros((size,), o.dtype)
-        for j in range(k):
-            x = t[0] if len(t) == 1 else t[j]  # a shared field: the same tangent in every branch
-            if type(x) is not SymbolicZero:
-                acc = acc.at[to[j]].add(x, mode="drop")
-        dots.append(acc)
-    return out, tuple(dots)
-
-
-def _read(p: Pending, src=None, first=0) -> Rays:
+def _read(p: Pending, src, first=0) -> Rays:
     """The rays in the slots ``first, first + 1, ...`` of a compacted level, whose candidates are
-    ``src`` (a slice of ``p.src``; all of them when ``None``): one gather per field from the
-    parents' arrays, no interleaved copy of the candidates. A whole level's read is
-    differentiated as a scatter (:func:`_slots`)."""
+    ``src`` (a slice of ``p.src``): one gather per field from the parents' arrays, no
+    interleaved copy of the candidates."""
     br, k = p.br, len(p.br.d)
-    whole = src is None
-    src = p.src if whole else src
     parent, which = src // k, src % k
-    fields = (*((c,) for c in br.o), *(tuple(c) for c in zip(*br.d)), *(tuple(c) for c in zip(*br.w)))
-    if whole and p.dst is not None:
-        vals = _slots(k, fields, parent, which, p.dst)
-    else:
-        vals = tuple(_pick(f, parent, which) for f in fields)
-    o, d, w = V3(*vals[0:3]), V3(*vals[3:6]), V3(*vals[6:9])
+
+    def take(parts):
+        out = parts[0][parent]
+        for j in range(1, k):
+            out = where(which == j, parts[j][parent], out)
+        return out
+
     alive = first + jnp.arange(src.shape[0]) < p.count
-    return Rays(o, d, w, br.sample[parent], alive)
+    return Rays(br.o[parent], take(br.d), take(br.w), br.sample[parent], alive)
 
 
 def _compact(br: Branches, capacity: int):
     """The live rays of all branches in order (:func:`_order`), read into exactly ``capacity``
     slots, dead rays filling the rest; and the path weight dropped."""
     p, dropped = _order(br, capacity)
-    return _read(p), dropped
+    return _read(p, p.src), dropped
 
 
 def _sample_branch(br: Branches, key, offset) -> Branches:
@@ -344,7 +291,7 @@ def _next(plan: Plan, br: Branches, key, offset, capacity: int):
 def _next_level(plan: Plan, br: Branches, key, offset, capacity: int):
     """The next level's rays (:func:`_next`, read) and the path weight dropped."""
     p, dropped = _next(plan, br, key, offset, capacity)
-    return _read(p), dropped
+    return _read(p, p.src), dropped
 
 
 # Rematerialization keeps the searches' results (hit kind, index, t; shadow-ray blocked flags:
@@ -433,7 +380,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
                                                 plan.max_depth if last else 0, k)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
         if isinstance(rays, Pending) and (chunk is None or rays.src.shape[0] <= chunk):
-            rays = _read(rays)  # a lazy level too small to chunk
+            rays = _read(rays, rays.src)  # a lazy level too small to chunk
         if isinstance(rays, Pending) or not (first or chunk is None or rays.alive.shape[0] <= chunk):
             # the scan's carry, differentiable after its first live chunk anyway: instantiated,
             # the scan is linearized once
@@ -445,7 +392,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)
         nxt, lost = _next(plan, children, jax.random.fold_in(key, 1_000_003 + depth), offset, capacity)
-        return (nxt._replace(dst=None) if plan.lazy else _read(nxt)), radiance, lost
+        return (nxt if plan.lazy else _read(nxt, nxt.src)), radiance, lost
 
     branches = plan.mirror or plan.refract
     if plan.max_depth == 0 or not branches:
@@ -509,14 +456,13 @@ def _pad(rays: Rays, size: int) -> Rays:
 def _fit_parents(p: Pending) -> Pending:
     """The same level with exactly as many parents as slots: dead parents appended (the
     candidates' indices do not change), or, where the parents are more, the level read and each
-    ray its own parent. Without ``dst``: the lazy program is not differentiated."""
+    ray its own parent."""
     n, size, k = p.br.o.shape[0], p.src.shape[0], len(p.br.d)
-    p = p._replace(dst=None)
     if n < size:
         pad = lambda a: jnp.concatenate([a, jnp.zeros((size - n,) + a.shape[1:], a.dtype)])
         return p._replace(br=jax.tree.map(pad, p.br))
     if n > size:
-        r = _read(p)
+        r = _read(p, p.src)
         br = Branches(r.o, r.sample, (r.d,) * k, (r.w,) * k, (r.alive,) * k)
         return Pending(br, jnp.arange(size, dtype=jnp.int32) * k, p.count)
     return p

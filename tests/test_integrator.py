@@ -176,40 +176,6 @@ def test_compaction_keeps_order_interleaves_branches_and_reports_what_does_not_f
     np.testing.assert_allclose(float(dropped), 1.0)
 
 
-@pytest.mark.parametrize("capacity", [10, 4])  # 4: three live candidates do not fit
-def test_a_whole_level_read_differentiates_as_the_gathers_do_and_keeps_symbolic_zeros(capacity):
-    """``_read`` of a whole level differentiates as the scatter of each candidate to its slot
-    (``_slots``: its transpose is a gather). Its Jacobian in both modes equals the one of the
-    plain gathers on the live slots (a candidate that does not fit has none), the dead slots have
-    derivative 0, and a field with no tangent keeps a symbolic zero (no scatter is staged)."""
-    n = 6
-    alive = (jnp.asarray([1, 0, 1, 1, 0, 0], bool), jnp.asarray([1, 1, 0, 1, 0, 1], bool))
-    base = jnp.arange(n * 3, dtype=jnp.float64).reshape(n, 3) / 7.0
-    sample = jnp.arange(n, dtype=jnp.int32)
-
-    def level(o, d_r, w_t, slots):
-        v3 = I.V3.of
-        br = I.Branches(v3(o), sample, (v3(d_r), v3(base * 2)), (v3(base + 1), v3(w_t)), alive)
-        p, _ = I._order(br, capacity)
-        r = I._read(p if slots else p._replace(dst=None))
-        return jnp.stack([r.o.stack(), r.d.stack(), r.w.stack()]), r.alive
-
-    args = (base, base + 3, base - 2)
-    live = np.asarray(level(*args, True)[1])
-    assert live.sum() == min(capacity, 7)
-    for jac in (jax.jacrev, jax.jacfwd):
-        ours = jac(lambda *a: level(*a, True)[0], argnums=(0, 1, 2))(*args)
-        plain = jac(lambda *a: level(*a, False)[0], argnums=(0, 1, 2))(*args)
-        for a, b in zip(ours, plain):
-            a, b = np.asarray(a), np.asarray(b)  # (3 fields, slots, 3, n, 3)
-            np.testing.assert_array_equal(a[:, live], b[:, live])
-            assert not a[:, ~live].any()
-    # only w_t varies: the origins and directions keep a symbolic-zero tangent, so the staged
-    # derivative scatters the three components of one branch's weights and nothing else
-    jvp = jax.make_jaxpr(lambda w: jax.jvp(lambda x: level(base, base + 3, x, True)[0], (w,), (w,)))(base)
-    assert str(jvp).count("scatter-add") == 3
-
-
 @pytest.mark.parametrize("varied", [("glass.eta", "glass.rho_t"), ("floor.rho_r",), ("gold.rho_s",)])
 def test_the_scan_over_levels_is_linearized_once(monkeypatch, varied):
     """``lax.scan`` finds its carries' nonzero tangents by a fixed point, one more pass over the
