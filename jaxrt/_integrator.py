@@ -105,15 +105,16 @@ class Branches(NamedTuple):
 
 
 class Materials(NamedTuple):
-    """Per-material parameters, indexed by material id (colors as :class:`~jaxrt._math.V3` of
-    ``(M,)`` components)."""
+    """Per-material parameters, indexed by material id: tables of ``M`` rows given row by row
+    (tuples of scalars; colors as :class:`~jaxrt._math.V3` of such tuples), read with
+    :func:`~jaxrt._math.take`, so that each material's parameter keeps its own tangent."""
 
     rho: V3
     rho_s: V3
-    p: jnp.ndarray  # (M,)
+    p: tuple  # M scalars
     rho_r: V3
     rho_t: V3
-    eta: jnp.ndarray  # (M,)
+    eta: tuple
 
 
 def _at_hits(plan: Plan, mats: Materials, m) -> Materials:
@@ -439,7 +440,7 @@ def _differentiable_carry(plan: Plan, mats: Materials, zero, rays: Rays, radianc
     radiance = radiance.map(lambda r: r + zero)
     bends = np.flatnonzero(plan.can_refract) if plan.refract else np.zeros((0,), int)
     if bends.size:
-        moved = tangent_zero(mats.eta[bends])
+        moved = tangent_zero([mats.eta[int(i)] for i in bends])
         rays = rays._replace(o=rays.o.map(lambda a: a + moved))
     return rays, radiance
 

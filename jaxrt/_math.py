@@ -204,32 +204,49 @@ def take(table, index):
     """``table[index]`` (rows of an array, or of each component of a :class:`V3`); an index outside
     the table reads its nearest row (a miss's ``-1`` reads row 0).
 
+    A table may also be given row by row (a tuple of rows, or a :class:`V3` of such tuples):
+    then each row keeps its own tangent, and a row that is not differentiated (a symbolic zero)
+    costs nothing in the derivative. (Rows stacked into one array all share the array's
+    tangent: the reverse pass then sums every row's cotangent over all rays, one reduction per
+    row and field, wanted or not.)
+
     A table of a few rows (a scene's materials, spheres, planes, quads) is read by one n-way
     select (``lax.select_n``), elementwise and fused into the consumer; XLA:CPU runs each gather
     as a loop of its own, one per component and table."""
-    comps = list(table) if isinstance(table, V3) else [jnp.asarray(table)]
-    n = comps[0].shape[0]
+    comps = list(table) if isinstance(table, V3) else [table]
     index = jnp.asarray(index)
+    out = [_take(c, index) for c in comps]
+    return V3(*out) if isinstance(table, V3) else out[0]
+
+
+def _take(c, index):
+    if isinstance(c, (tuple, list)):
+        cases = [jnp.asarray(r) for r in c]
+        if len(cases) > TAKE_SELECT_MAX:
+            c, cases = jnp.stack(cases), None
+    else:
+        c, cases = jnp.asarray(c), None
+    n = len(cases) if cases is not None else c.shape[0]
     if n > TAKE_SELECT_MAX:
         index = jax.lax.clamp(jnp.asarray(0, index.dtype), index, jnp.asarray(n - 1, index.dtype))
-        out = [c[index] for c in comps]
-    elif n == 1:
-        out = [jnp.broadcast_to(c[0], index.shape + c.shape[1:]) for c in comps]
+        return c[index]
+    row = cases[0].shape if cases is not None else c.shape[1:]
+    shape = index.shape + row
+    if n == 1:
+        return jnp.broadcast_to(cases[0] if cases is not None else c[0], shape)
+    which = jax.lax.clamp(jnp.int32(0), index.astype(jnp.int32), jnp.int32(n - 1))
+    if n == 2:
+        which = which == 1
+    w = which if not row else jax.lax.broadcast_in_dim(which, shape, tuple(range(index.ndim)))
+    if cases is not None:  # rows as they are, each broadcast to the output's shape
+        cases = [jax.lax.broadcast_in_dim(r, shape, tuple(range(index.ndim, len(shape)))) for r in cases]
     else:
-        which = jax.lax.clamp(jnp.int32(0), index.astype(jnp.int32), jnp.int32(n - 1))
-        if n == 2:
-            which = which == 1
-        out = []
-        for c in comps:
-            shape = index.shape + c.shape[1:]
-            w = which if c.ndim == 1 else jax.lax.broadcast_in_dim(which, shape, tuple(range(index.ndim)))
-            # each (1, ...) row broadcast straight to the output's shape (its leading 1 against
-            # the index's last axis): one equation per row
-            lead = (index.ndim - 1,) if index.ndim else ()
-            cases = [jax.lax.broadcast_in_dim(r, shape, lead + tuple(range(index.ndim, len(shape))))
-                     if index.ndim else jnp.reshape(r, shape) for r in jax.lax.split(c, (1,) * n)]
-            out.append(jax.lax.select_n(w, *cases))
-    return V3(*out) if isinstance(table, V3) else out[0]
+        # each (1, ...) row broadcast straight to the output's shape (its leading 1 against
+        # the index's last axis): one equation per row
+        lead = (index.ndim - 1,) if index.ndim else ()
+        cases = [jax.lax.broadcast_in_dim(r, shape, lead + tuple(range(index.ndim, len(shape))))
+                 if index.ndim else jnp.reshape(r, shape) for r in jax.lax.split(c, (1,) * n)]
+    return jax.lax.select_n(w, *cases)
 
 
 def dot(a, b):

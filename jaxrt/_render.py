@@ -115,8 +115,10 @@ def _materials(scene: Scene, params, dtype) -> Materials:
         z = jnp.zeros((1,), dtype)
         z3 = V3(z, z, z)
         return Materials(z3, z3, z + 1, z3, z3, z + 1)
-    get = lambda f: jnp.stack([params[f"{m}.{f}"] for m in names])
-    rgb = lambda f: V3.of(get(f))
+    # row by row (``jaxrt._math.take``): a material's parameter that is not differentiated keeps
+    # a symbolic-zero tangent, and the reverse pass sums cotangents only for the rows that are
+    get = lambda f: tuple(jnp.asarray(params[f"{m}.{f}"]) for m in names)
+    rgb = lambda f: V3(*(tuple(r[c] for r in get(f)) for c in range(3)))
     return Materials(rgb("rho"), rgb("rho_s"), get("p"), rgb("rho_r"), rgb("rho_t"), get("eta"))
 
 

@@ -105,6 +105,30 @@ def test_take_reads_rows_like_indexing_and_rows_splits_them(n):
     np.testing.assert_allclose(g, want_g, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("n", [1, 2, 5, TAKE_SELECT_MAX + 1])
+def test_take_of_a_table_given_row_by_row_reads_the_same_and_differentiates_only_its_varied_rows(n):
+    """A table given as a tuple of rows (``Materials``) reads like the stacked array, and its
+    derivative sums cotangents only for the rows that have a tangent: with one varied row of
+    five, the reverse pass stages one reduction for it, not five."""
+    table = RNG.normal(size=(n, 3))
+    index = jnp.asarray(RNG.integers(-1, n + 1, size=(7, 11)))
+    rows_ = tuple(jnp.asarray(r) for r in table)
+    np.testing.assert_array_equal(take(rows_, index), take(jnp.asarray(table), index))
+    v3 = V3(*(tuple(jnp.asarray(r[c]) for r in table) for c in range(3)))
+    np.testing.assert_array_equal(take(v3, index).stack(), take(V3.of(table), index).stack())
+    w = jnp.asarray(RNG.normal(size=(7, 11)))
+    g = jax.grad(lambda r: jnp.sum(take((*rows_[:-1], r), index) * w[..., None]))(rows_[-1])
+    want = np.zeros((n, 3))
+    np.add.at(want, np.clip(np.asarray(index), 0, n - 1), np.asarray(w)[..., None] * np.ones(3))
+    np.testing.assert_allclose(g, want[-1], rtol=1e-5, atol=1e-5)
+    if n == 5:
+        col = tuple(jnp.asarray(r[0]) for r in table)
+        count = lambda f, x: str(jax.make_jaxpr(jax.grad(f))(x)).count("reduce_sum")
+        by_rows = count(lambda x: jnp.sum(take((*col[:2], x, *col[3:]), index) * w), col[2])
+        stacked = count(lambda x: jnp.sum(take(jnp.stack([*col[:2], x, *col[3:]]), index) * w), col[2])
+        assert (by_rows, stacked) == (2, n + 1)  # the loss's own sum, and one per row differentiated
+
+
 def test_materialize_is_the_identity_in_value_and_in_both_derivatives():
     tree = (V3.of(A), jnp.asarray(S), jnp.arange(50), jnp.asarray(S) > 1.0)
     out = jax.jit(materialize)(tree)
