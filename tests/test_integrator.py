@@ -203,6 +203,41 @@ def test_compaction_keeps_order_interleaves_branches_and_reports_what_does_not_f
         assert int(sink.total) == 7
 
 
+@pytest.mark.parametrize("cap", [10, 4])
+def test_compaction_derivatives_move_each_kept_candidate_to_its_slot(cap):
+    """``_compact`` scatters tangents to the slots (so that reverse mode gathers, ``_moved``):
+    forward and reverse mode agree with central differences and with the plain gather's
+    derivative on the kept rays, overflow included; the branches' tangents stay apart."""
+    n = 6
+    alive = (jnp.asarray([1, 0, 1, 1, 0, 0], bool), jnp.asarray([1, 1, 0, 1, 0, 1], bool))
+    sample = jnp.arange(n, dtype=jnp.int32)
+    key = jax.random.split(jax.random.key(3), 5)
+    o, d_r, d_t, w_r, w_t = (jax.random.normal(k, (n, 3), jnp.float64) for k in key)
+    live = min(cap, 7)
+
+    def moved(o, d_r, d_t, w_r, w_t):
+        br = I.Branches(I.V3.of(o), sample, (I.V3.of(d_r), I.V3.of(d_t)), (I.V3.of(w_r), I.V3.of(w_t)), alive)
+        out = I._compact(br, cap)[0]
+        return jnp.concatenate([out.o.stack(), out.d.stack(), out.w.stack()], axis=1)[:live]
+
+    def gathered(o, d_r, d_t, w_r, w_t):  # the same rays by a plain gather of the kept candidates
+        order = np.array([0, 1, 3, 4, 6, 7, 11])[:live]  # the live candidates, parent * 2 + branch
+        parent, b = order // 2, order % 2
+        d = jnp.where(b[:, None] == 1, d_t[parent], d_r[parent])
+        w = jnp.where(b[:, None] == 1, w_t[parent], w_r[parent])
+        return jnp.concatenate([o[parent], d, w], axis=1)
+
+    args = (o, d_r, d_t, w_r, w_t)
+    np.testing.assert_array_equal(np.asarray(moved(*args)), np.asarray(gathered(*args)))
+    check_grads(moved, args, order=1, modes=("fwd", "rev"))
+    tangents = tuple(jax.random.normal(k, (n, 3), jnp.float64) for k in jax.random.split(jax.random.key(4), 5))
+    np.testing.assert_allclose(np.asarray(jax.jvp(moved, args, tangents)[1]),
+                               np.asarray(jax.jvp(gathered, args, tangents)[1]), rtol=0, atol=1e-15)
+    ct = jax.random.normal(jax.random.key(5), (live, 9), jnp.float64)
+    for a, b in zip(jax.vjp(moved, *args)[1](ct), jax.vjp(gathered, *args)[1](ct)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
+
+
 @pytest.mark.parametrize("varied", [("glass.eta", "glass.rho_t"), ("floor.rho_r",), ("gold.rho_s",)])
 def test_the_scan_over_levels_is_linearized_once(monkeypatch, varied):
     """``lax.scan`` finds its carries' nonzero tangents by a fixed point, one more pass over the
