@@ -45,6 +45,7 @@ import numpy as np
 
 from . import _lights, _shading
 from ._math import V3, SymbolicZero, computed, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
+from ._math import move as move_tangent
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
 
@@ -254,15 +255,13 @@ def _compact(br: Branches, capacity: int, size: int | None = None):
 
 
 def _moved(br: Branches, src, slot) -> Rays:
-    """``_gather(br, src)``, computed into memory (as in :func:`_place`), whose tangents are
-    moved the other way: scattered from each candidate to its ``slot`` (interleaved, ``size`` or
-    more where it is not kept) instead of gathered by ``src``. The two are the same linear map on
-    the kept rays (the dead slots' tangents, which no contribution reads, are zero instead of
-    ray 0's); transposed (reverse mode), the scatter is a gather by ``slot``, where the gather's
-    transpose would be a scatter-add per field, a serial loop on XLA CPU (measured: 18% of the
-    glass scene's gradient time)."""
+    """``_gather(br, src)``, computed into memory (as in :func:`_place`), with tangents moved by
+    :func:`~jaxrt._math.move`: gathered by ``src`` in forward mode and, transposed, by ``slot``
+    (each interleaved candidate's slot, ``size`` or more where it is not kept) in reverse mode,
+    where the gather's own transpose is a scatter-add per field, a serial loop on XLA CPU
+    (measured: 18% of the glass scene's gradient time). The dead slots' tangents, which no
+    contribution reads, are zero instead of ray 0's."""
     fields = (br.o, br.d, br.w)
-    size = src.shape[0]
     k = len(br.d)
 
     @jax.custom_jvp
@@ -273,23 +272,18 @@ def _moved(br: Branches, src, slot) -> Rays:
         fields, sample, src, slot = primals
         (to, td, tw), _, _, _ = tangents
         out = move(fields, sample, src, slot)
-        # one index array for every field's scatter: a residual saved once, not once per field
-        idx = slot.reshape(-1, 1)
-        dims = jax.lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
-                                               scatter_dims_to_operand_dims=(0,))
+        idx = slot.reshape(-1)
 
-        def scatter(parts, like):  # parts: one tangent (n,) per branch, or one for all
+        def moved(parts, like):  # parts: one tangent (n,) per branch (interleaved), or one for all
             if all(isinstance(t, SymbolicZero) for t in parts):
                 return SymbolicZero(jax.typeof(like).to_tangent_aval())
-            parts = [jnp.zeros(br.sample.shape, like.dtype) if isinstance(t, SymbolicZero) else t
-                     for t in parts]
+            parts = [jnp.zeros(sample.shape, like.dtype) if isinstance(t, SymbolicZero) else t for t in parts]
             flat = jnp.stack(parts, axis=1).reshape(-1) if len(parts) > 1 else parts[0]
-            return jax.lax.scatter_add(jnp.zeros((size,), like.dtype), idx, flat, dims, indices_are_sorted=True,
-                                       mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+            return move_tangent(flat, src, idx)
 
-        t_o = V3(*(scatter([c] * k, ref) for c, ref in zip(to, out[0])))
-        t_d = V3(*(scatter([list(t)[i] for t in td], list(out[1])[i]) for i in range(3)))
-        t_w = V3(*(scatter([list(t)[i] for t in tw], list(out[2])[i]) for i in range(3)))
+        t_o = V3(*(moved([c] * k, ref) for c, ref in zip(to, out[0])))
+        t_d = V3(*(moved([list(t)[i] for t in td], list(out[1])[i]) for i in range(3)))
+        t_w = V3(*(moved([list(t)[i] for t in tw], list(out[2])[i]) for i in range(3)))
         return out, (t_o, t_d, t_w, SymbolicZero(jax.typeof(out[3]).to_tangent_aval()))
 
     move.defjvp(jvp, symbolic_zeros=True)

@@ -453,3 +453,80 @@ def uniform_at(key, index, shape=(), dtype=None):
     else:
         u = (h >> 8).astype(dtype) * (2.0 ** -24)
     return u.reshape(jnp.shape(index) + tuple(shape))
+
+
+# --------------------------------------------------------------------------- moved tangents
+# A permutation's tangent map that stays a gather in both AD modes. A compaction gathers the
+# kept candidates into slots (``out[i] = t[src[i]]``); differentiated as a gather, reverse mode
+# transposes it into a scatter-add, a serial loop on XLA CPU. Two linear primitives, each the
+# other's transpose: ``move`` gathers by ``src`` (the slots' candidates) and ``unmove`` by
+# ``slot`` (the candidates' slots). Forward mode (``jax.jvp``, ``jacfwd``) runs ``move``, reverse
+# mode ``unmove``: both gathers.
+
+def _move_impl(t, src, slot):
+    """``t[..., src[i]]`` at each slot ``i`` that its candidate fills (``slot[src[i]] == i``), else 0."""
+    valid = jnp.take(slot, src, axis=0) == jnp.arange(src.shape[0], dtype=slot.dtype)
+    return jnp.where(valid, jnp.take(t, src, axis=-1), jnp.zeros((), t.dtype))
+
+
+def _unmove_impl(ct, src, slot):
+    """``ct[..., slot[c]]`` for each candidate ``c`` with a slot (``slot[c] < len(src)``), else 0."""
+    ok = slot < src.shape[0]
+    return jnp.where(ok, jnp.take(ct, jnp.where(ok, slot, 0), axis=-1), jnp.zeros((), ct.dtype))
+
+
+def _linear_permutation(name, impl, out_len):
+    from jax.extend.core import Primitive
+    from jax.interpreters import ad, batching, mlir
+
+    prim = Primitive(name)
+    prim.def_impl(impl)
+    prim.def_abstract_eval(lambda t, src, slot: jax.core.ShapedArray(t.shape[:-1] + (out_len(src, slot),), t.dtype))
+    mlir.register_lowering(prim, mlir.lower_fun(impl, multiple_results=False))
+
+    def jvp(primals, tangents):
+        dt = tangents[0]
+        out = prim.bind(*primals)
+        if type(dt) is ad.Zero:
+            return out, ad.Zero.from_primal_value(out)
+        return out, prim.bind(ad.instantiate_zeros(dt), *primals[1:])
+
+    def batch(args, dims):
+        t, src, slot = args
+        dt, ds, dl = dims
+        if ds is not batching.not_mapped or dl is not batching.not_mapped:  # per-batch permutations
+            return jax.vmap(impl, in_axes=(dt, ds, dl))(t, src, slot), 0
+        return prim.bind(jnp.moveaxis(t, dt, 0) if dt is not batching.not_mapped else t, src, slot), (
+            0 if dt is not batching.not_mapped else batching.not_mapped)
+
+    ad.primitive_jvps[prim] = jvp
+    batching.primitive_batchers[prim] = batch
+    return prim
+
+
+_move_p = _linear_permutation("jaxrt_move", _move_impl, lambda src, slot: src.shape[0])
+_unmove_p = _linear_permutation("jaxrt_unmove", _unmove_impl, lambda src, slot: slot.shape[0])
+
+
+def _transposes():
+    from jax.interpreters import ad
+
+    def rule(other):
+        def transpose(ct, t, src, slot):
+            if type(ct) is ad.Zero:
+                return [None, None, None]
+            return [other.bind(ad.instantiate_zeros(ct), src, slot), None, None]
+        return transpose
+
+    ad.primitive_transposes[_move_p] = rule(_unmove_p)
+    ad.primitive_transposes[_unmove_p] = rule(_move_p)
+
+
+_transposes()
+
+
+def move(t, src, slot):
+    """The linear map ``t -> t[..., src]`` of a compaction (each slot ``i`` filled by candidate
+    ``src[i]`` where ``slot[src[i]] == i``, zero elsewhere), transposed as a gather by ``slot``
+    (``slot[c]``: candidate ``c``'s slot, ``len(src)`` or more where it has none)."""
+    return _move_p.bind(t, src, slot)

@@ -271,3 +271,32 @@ def test_camera_rays_put_each_sample_where_offsets_says(sampler, spp):
     want /= np.linalg.norm(want, axis=1, keepdims=True)
     np.testing.assert_allclose(d.stack(), want, atol=1e-14)
     np.testing.assert_array_equal(o.stack(), np.broadcast_to([0.0, 1.0, 3.0], want.shape))
+
+
+def test_move_is_the_compaction_gather_and_stays_a_gather_in_both_modes():
+    """``move`` (a compaction's tangent map): slots filled by ``src``, zero where no candidate
+    fills them; forward and reverse mode against differences (order 2), the reverse mode a
+    gather by ``slot`` (no scatter in the gradient's program); under ``vmap`` and ``jacfwd``."""
+    from jaxrt._math import move
+
+    src = jnp.asarray([0, 2, 3, 0])  # slots 0-2 hold candidates 0, 2, 3; slot 3 is dead
+    slot = jnp.asarray([0, 4, 1, 2])  # candidate 1 has no slot (4 = len(src))
+    x = jnp.asarray([1.0, 2.0, 3.0, 4.0], jnp.float64)
+    np.testing.assert_array_equal(np.asarray(move(x, src, slot)), [1.0, 3.0, 4.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(jax.jit(move)(x, src, slot)), [1.0, 3.0, 4.0, 0.0])
+    f = lambda x: move(x * x, src, slot)
+    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
+    expect = np.zeros((4, 4))
+    expect[0, 0], expect[1, 2], expect[2, 3] = 2.0, 6.0, 8.0
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), expect)
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), expect)
+    batch = jnp.stack([x, 2 * x])
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda x: move(x, src, slot))(batch)),
+                                  [[1.0, 3.0, 4.0, 0.0], [2.0, 6.0, 8.0, 0.0]])
+    # per-batch permutations (vmapped indices) take the plain gather
+    np.testing.assert_array_equal(np.asarray(jax.vmap(move)(batch, jnp.stack([src, src]), jnp.stack([slot, slot]))),
+                                  [[1.0, 3.0, 4.0, 0.0], [2.0, 6.0, 8.0, 0.0]])
+    text = str(jax.make_jaxpr(jax.grad(lambda x: jnp.sum(f(x) * jnp.arange(4.0))))(x))
+    assert "jaxrt_unmove" in text and "scatter" not in text
+    hlo = jax.jit(jax.grad(lambda x: jnp.sum(f(x) * jnp.arange(4.0)))).lower(x).as_text()
+    assert "scatter" not in hlo
