@@ -43,15 +43,20 @@ def split_path(scene: Scene, path: str) -> tuple[str, Optional[int]]:
 
 
 def merge(scene: Scene, overrides: Optional[Mapping[str, Array]], dtype) -> dict[str, Array]:
-    """The scene's parameters with ``overrides`` (full paths or single channels) applied."""
-    params = {k: jnp.asarray(v, dtype) for k, v in scene.params.items()}
+    """The scene's parameters with ``overrides`` (full paths or single channels) applied.
+
+    The values not overridden stay host (NumPy) arrays, which the compiled program's call moves
+    to the device on its fast path: a ``jnp.asarray`` per parameter costs more than a small
+    render (measured: 1.7 ms a call for the 33 parameters of the mirror scene, against 0.9 ms
+    for the whole 32x32 render)."""
+    params: dict = {k: np.asarray(v, dtype) for k, v in scene.params.items()}
     for path, value in (overrides or {}).items():
         base, channel = split_path(scene, path)
         value = jnp.asarray(value, dtype)
         if channel is None:
             params[base] = jnp.broadcast_to(value, np.shape(scene.params[base])).astype(dtype)
         else:
-            params[base] = params[base].at[channel].set(value)
+            params[base] = jnp.asarray(params[base]).at[channel].set(value)
     return params
 
 
