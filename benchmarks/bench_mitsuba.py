@@ -114,11 +114,15 @@ def sampler_for(spp: int) -> str:
 
 
 def timed(fn, seeds):
-    """Call ``fn(seed)`` once to warm up, then once per remaining seed: (warm-up s, times s, outputs)."""
+    """Call ``fn(seed)`` once to compile and warm up, once more untimed, then once per remaining
+    seed: (first call s, times s, outputs). The second untimed call is part of the warm-up: the
+    first calls after a compile run slower (fresh buffers; measured on the diffuse scene at spp 1:
+    5.6 ms a call in the first five, 2.8 ms in the next five), for both renderers."""
     outs, times = [], []
     t0 = time.perf_counter()
     outs.append(fn(seeds[0]))
     first = time.perf_counter() - t0
+    fn(seeds[0])
     for s in seeds[1:]:
         t0 = time.perf_counter()
         outs.append(fn(s))

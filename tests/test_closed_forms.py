@@ -388,6 +388,31 @@ def test_parameter_overrides_change_the_image_as_the_formula_says():
     np.testing.assert_allclose(got, [RHO[0] / PI, 0.25 * 2 / PI, 0.0], rtol=1e-12)
 
 
+def test_merged_parameters_stay_on_the_host_except_the_overridden_ones():
+    """``merge`` leaves every value not overridden a NumPy array of the render's dtype (the compiled
+    call moves it on its fast path; a device array per parameter cost more than a small render),
+    applies full and single-channel overrides, traced ones included, and never writes into the
+    scene's own arrays."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrt._render import merge
+
+    d = doc([FLOOR], {"floor": {"rho": RHO}}, [{"type": "point", "position": [0, 1, 0], "power": 1.0}])
+    s = jaxrt.scene_from_dict(d)
+    before = {k: np.array(v) for k, v in s.params.items()}
+    m = merge(s, {"floor.rho[1]": 0.25, "lights[0].power": 2.0}, jnp.float64)
+    untouched = set(s.params) - {"floor.rho", "lights[0].power"}
+    assert untouched and all(type(m[k]) is np.ndarray and m[k].dtype == np.float64 for k in untouched)
+    np.testing.assert_array_equal(np.asarray(m["floor.rho"]), [RHO[0], 0.25, RHO[2]])
+    np.testing.assert_array_equal(np.asarray(m["lights[0].power"]), [2.0, 2.0, 2.0])
+    for k, v in s.params.items():
+        np.testing.assert_array_equal(v, before[k])
+    # traced overrides: a channel set from a tracer differentiates as the formula says
+    g = jax.grad(lambda x: merge(s, {"floor.rho[1]": x}, jnp.float64)["floor.rho"].sum() * 3.0)(0.5)
+    assert float(g) == 3.0
+
+
 # --- branching modes -----------------------------------------------------------------------------
 
 GLASS_DOC = doc(
