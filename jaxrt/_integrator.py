@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading
-from ._math import V3, SymbolicZero, computed, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
+from ._math import V3, SymbolicZero, computed, derivative_in_memory, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
 from ._math import move as move_tangent
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
@@ -175,7 +175,11 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     eta = at.eta
     eta1 = select(inside, eta, 1.0)
     eta2 = select(inside, 1.0, eta)
-    cos1 = dot(n, v)
+    # the derivatives of the cosine and of Fresnel's F computed into memory: in reverse mode, with
+    # ``eta`` differentiated, each component of the rays' origins and directions reran the whole
+    # Fresnel and refraction derivative chain (six fusions of ~570 operations a chunk; measured:
+    # the glass scene's gradient 0.90x the time at spp 4, 0.96x at spp 16, jacfwd 0.90x)
+    cos1 = derivative_in_memory(dot(n, v))
     if plan.uses_fresnel:
         modes = np.array([{"none": 0, "exact": 1, "schlick": 2}[f] for f in plan.fresnel], np.int32)
         mode = take(modes, m)
@@ -185,6 +189,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         if "schlick" in plan.fresnel:
             f = select(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
         fres = mode != 0
+        f = derivative_in_memory(f)
     ds, ws, oks = [], [], []
     if plan.mirror:
         w_r = at.rho_r
@@ -195,7 +200,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         ws.append(rays.w * w_r)
         oks.append(ok)
     if plan.refract:
-        t, tir = refract(v, n, eta1 / eta2)
+        t, tir = refract(v, n, eta1 / eta2, cos1)
         w_t = at.rho_t
         if plan.uses_fresnel:
             w_t = where(fres, w_t * (1.0 - f), w_t)

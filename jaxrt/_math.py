@@ -530,3 +530,26 @@ def move(t, src, slot):
     ``src[i]`` where ``slot[src[i]] == i``, zero elsewhere), transposed as a gather by ``slot``
     (``slot[c]``: candidate ``c``'s slot, ``len(src)`` or more where it has none)."""
     return _move_p.bind(t, src, slot)
+
+
+@jax.custom_jvp
+def derivative_in_memory(x):
+    """``x`` itself, whose tangent (forward mode) and cotangent (reverse mode) are computed into
+    memory here, as :func:`materialize` does for values: XLA fuses the derivative's shared chain
+    into each consumer (in reverse mode, into the cotangent of every input it flows to) and runs it
+    again in each. The boundary is a conditional on a predicate of the primal (:func:`_always`),
+    so it stays linear in the tangent and transposes into a conditional on the cotangent."""
+    return x
+
+
+@derivative_in_memory.defjvp
+def _derivative_in_memory_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    if isinstance(dx, SymbolicZero) or not jnp.size(x):
+        return x, dx
+    pred = _always(x).astype(jnp.int32)
+    zeros = lambda t: jax.tree.map(jnp.zeros_like, t)
+    return x, jax.lax.switch(pred, (zeros, lambda t: t, zeros), dx)
+
+
+derivative_in_memory.defjvp(_derivative_in_memory_jvp, symbolic_zeros=True)

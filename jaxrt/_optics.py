@@ -28,12 +28,13 @@ def refract_cos2_sq(cos1, ratio):
     return (1.0 - ratio) * (1.0 + ratio) + jnp.square(ratio * cos1)
 
 
-def refract(v, n, ratio):
+def refract(v, n, ratio, vn=None):
     """Snell's law: ``t = ratio ((v.n) n - v) - n sqrt(1 - ratio^2 (1 - (v.n)^2))``.
 
-    Returns ``(t, tir)``; where ``tir`` is true there is no refracted ray and ``t`` is 0.
+    Returns ``(t, tir)``; where ``tir`` is true there is no refracted ray and ``t`` is 0. ``vn``:
+    ``v.n`` where the caller has it already.
     """
-    vn = dot(v, n)
+    vn = dot(v, n) if vn is None else vn
     k = refract_cos2_sq(vn, ratio)
     tir = k < 0
     t = scale(scale(n, vn) - v, ratio) - scale(n, safe_sqrt(k))

@@ -300,3 +300,47 @@ def test_move_is_the_compaction_gather_and_stays_a_gather_in_both_modes():
     assert "jaxrt_unmove" in text and "scatter" not in text
     hlo = jax.jit(jax.grad(lambda x: jnp.sum(f(x) * jnp.arange(4.0)))).lower(x).as_text()
     assert "scatter" not in hlo
+
+
+def test_derivative_in_memory_is_the_identity_whose_derivatives_pass_a_conditional():
+    """``derivative_in_memory``: the value itself; derivatives in both modes against differences
+    (order 2) and exact Jacobians; the tangent and, transposed, the cotangent pass through a
+    conditional (the fusion boundary), a symbolic-zero tangent passes through as none; under
+    ``vmap`` (a batched predicate: a select, same values) and ``jit``."""
+    from jaxrt._math import derivative_in_memory
+
+    x = jnp.asarray([0.5, -1.0, 2.0], jnp.float64)
+    np.testing.assert_array_equal(np.asarray(derivative_in_memory(x)), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(jax.jit(derivative_in_memory)(x)), np.asarray(x))
+    f = lambda x: jnp.sin(derivative_in_memory(x * x)) * x
+    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
+    exact = np.diag(np.cos(np.asarray(x) ** 2) * 2 * np.asarray(x) ** 2 + np.sin(np.asarray(x) ** 2))
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), exact, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), exact, rtol=1e-13)
+    loss = lambda x: jnp.sum(f(x))
+    assert "cond" in str(jax.make_jaxpr(jax.grad(loss))(x))
+    assert "cond" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
+    # no tangent, no conditional: a value that nothing differentiates costs nothing
+    g = lambda y, c: derivative_in_memory(jax.lax.stop_gradient(c) * 2.0) + y
+    assert "cond" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
+    batch = jnp.stack([x, 2 * x])
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)),
+                               np.stack([np.asarray(jax.grad(loss)(b)) for b in batch]), rtol=1e-13)
+    # edges: zero, a huge value and an empty array stay finite and exact
+    for y in (jnp.zeros(3), jnp.full(3, 1e300), jnp.zeros((0,))):
+        assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: jnp.sum(derivative_in_memory(y)))(y))))
+
+
+def test_refract_with_the_cosine_given_is_refract():
+    """``refract(v, n, ratio, vn)`` with ``vn = v.n`` (the integrator passes its cosine, whose
+    derivative it keeps in memory) is the same function, values and derivatives."""
+    v, n = normalize(V3.of(A[:10])), normalize(V3.of(B[:10]))
+    n = where(dot(n, v) < 0, -n, n)
+    ratio = jnp.asarray(1 / 1.5, jnp.float64)
+    t0, tir0 = refract(v, n, ratio)
+    t1, tir1 = refract(v, n, ratio, dot(v, n))
+    np.testing.assert_array_equal(np.asarray(t0.stack()), np.asarray(t1.stack()))
+    np.testing.assert_array_equal(np.asarray(tir0), np.asarray(tir1))
+    g0 = jax.grad(lambda r: jnp.sum(refract(v, n, r)[0].stack()))(ratio)
+    g1 = jax.grad(lambda r: jnp.sum(refract(v, n, r, dot(v, n))[0].stack()))(ratio)
+    np.testing.assert_allclose(float(g0), float(g1), rtol=1e-14)
