@@ -532,13 +532,54 @@ def move(t, src, slot):
     return _move_p.bind(t, src, slot)
 
 
+def _keep_impl(t):
+    """``t`` itself, through a three-way ``lax.switch`` whose index is always 1 (``_always``): the
+    conditional is a fusion boundary, so ``t`` is computed into memory where its consumers read it."""
+    zeros = lambda t: jnp.zeros_like(t)
+    return jax.lax.switch(_always(t).astype(jnp.int32), (zeros, lambda t: t, zeros), t)
+
+
+def _keep_primitive():
+    """``jaxrt_keep``: the identity, lowered as :func:`_keep_impl`; linear, its own transpose, and
+    batched as itself on the batched array. A primitive rather than the conditional itself: under
+    ``vmap`` the predicate of a ``lax.switch`` on a batched array is batched, JAX turns the
+    conditional into a select whose operands pass ``stop_gradient``, and that has no transpose."""
+    from jax.extend.core import Primitive
+    from jax.interpreters import ad, batching, mlir
+
+    prim = Primitive("jaxrt_keep")
+    prim.def_impl(_keep_impl)
+    prim.def_abstract_eval(lambda t: jax.core.ShapedArray(t.shape, t.dtype))
+    mlir.register_lowering(prim, mlir.lower_fun(_keep_impl, multiple_results=False))
+
+    def jvp(primals, tangents):
+        (t,), (dt,) = primals, tangents
+        out = prim.bind(t)
+        if type(dt) is ad.Zero:
+            return out, ad.Zero.from_primal_value(out)
+        return out, prim.bind(ad.instantiate_zeros(dt))
+
+    def transpose(ct, t):
+        if type(ct) is ad.Zero:
+            return [None]
+        return [prim.bind(ad.instantiate_zeros(ct))]
+
+    ad.primitive_jvps[prim] = jvp
+    ad.primitive_transposes[prim] = transpose
+    batching.primitive_batchers[prim] = lambda args, dims: (prim.bind(args[0]), dims[0])
+    return prim
+
+
+_keep_p = _keep_primitive()
+
+
 @jax.custom_jvp
 def derivative_in_memory(x):
     """``x`` itself, whose tangent (forward mode) and cotangent (reverse mode) are computed into
-    memory here, as :func:`materialize` does for values: XLA fuses the derivative's shared chain
-    into each consumer (in reverse mode, into the cotangent of every input it flows to) and runs it
-    again in each. The boundary is a conditional on a predicate of the primal (:func:`_always`),
-    so it stays linear in the tangent and transposes into a conditional on the cotangent."""
+    memory here, as :func:`computed` does for values: XLA fuses the derivative's shared chain into
+    each consumer (in reverse mode, into the cotangent of every input it flows to) and runs it
+    again in each. The tangent passes ``jaxrt_keep``, a linear identity lowered as a conditional
+    (a fusion boundary) and transposed into itself, so the cotangent is kept in memory too."""
     return x
 
 
@@ -547,9 +588,7 @@ def _derivative_in_memory_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     if isinstance(dx, SymbolicZero) or not jnp.size(x):
         return x, dx
-    pred = _always(x).astype(jnp.int32)
-    zeros = lambda t: jax.tree.map(jnp.zeros_like, t)
-    return x, jax.lax.switch(pred, (zeros, lambda t: t, zeros), dx)
+    return x, _keep_p.bind(dx)
 
 
 derivative_in_memory.defjvp(_derivative_in_memory_jvp, symbolic_zeros=True)

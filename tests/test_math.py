@@ -318,14 +318,19 @@ def test_derivative_in_memory_is_the_identity_whose_derivatives_pass_a_condition
     np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), exact, rtol=1e-13)
     np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), exact, rtol=1e-13)
     loss = lambda x: jnp.sum(f(x))
-    assert "cond" in str(jax.make_jaxpr(jax.grad(loss))(x))
-    assert "cond" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
-    # no tangent, no conditional: a value that nothing differentiates costs nothing
+    assert "jaxrt_keep" in str(jax.make_jaxpr(jax.grad(loss))(x))
+    assert "jaxrt_keep" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
+    assert "case" in jax.jit(jax.grad(loss)).lower(x).as_text()  # lowered as a conditional
+    # no tangent, no boundary: a value that nothing differentiates costs nothing
     g = lambda y, c: derivative_in_memory(jax.lax.stop_gradient(c) * 2.0) + y
-    assert "cond" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
+    assert "jaxrt_keep" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
+    # batched both ways round: vmap of grad, and grad of vmap (a conditional on a batched predicate
+    # would become a select with stop_gradient operands, which cannot be transposed)
     batch = jnp.stack([x, 2 * x])
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)),
-                               np.stack([np.asarray(jax.grad(loss)(b)) for b in batch]), rtol=1e-13)
+    each = np.stack([np.asarray(jax.grad(loss)(b)) for b in batch])
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)), each, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.grad(lambda b: jnp.sum(jax.vmap(loss)(b)))(batch)), each, rtol=1e-13)
+    check_grads(jax.vmap(f), (batch,), order=2, modes=("fwd", "rev"))
     # edges: zero, a huge value and an empty array stay finite and exact
     for y in (jnp.zeros(3), jnp.full(3, 1e300), jnp.zeros((0,))):
         assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: jnp.sum(derivative_in_memory(y)))(y))))
