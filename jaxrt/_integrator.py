@@ -311,6 +311,18 @@ def _sink(like: Rays, size: int) -> Sink:
     return Sink(rays, jnp.zeros((), jnp.int32), jnp.zeros((), like.o.dtype))
 
 
+def _in_place(like: Rays) -> Sink:
+    """The next level written over this one's slots (``_chunked``), for levels whose rays have
+    one child at most: the children of the chunks up to ``j`` are no more than their rays, so
+    chunk ``j``'s block lands on slots that chunk ``j`` or one before it has read. No level is
+    allocated, filled with copies of a ray (:func:`_sink`) and copied out of the scan: the
+    bundled mirror scene's forward render took 0.85x the time at spp 16, 0.90x at spp 1 and 4
+    (one process, both programs, calls interleaved). Each chunk's rays are read into memory
+    first (``_chunked``), so that XLA need not copy the level to keep the reads apart from the
+    writes. The dead slots hold the level's own (finite) rays."""
+    return Sink(None, jnp.zeros((), jnp.int32), jnp.zeros((), like.o.dtype))
+
+
 def _place(sink: Sink, br: Branches, capacity: int) -> Sink:
     """A chunk's candidate children appended to the next level, live ones in order after those
     placed before them: the same slots as compacting the whole level at once (:func:`_compact`),
@@ -387,6 +399,7 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     its slots. The radiance is the scan's carry, which each live chunk updates in place, so the
     dead chunks scatter no contributions; so is the sink, so the dead chunks write no children
     and the next level is compacted as it is written, with no pass over the whole level.
+    ``sink`` from :func:`_in_place`: the children overwrite the level's own slots (read lazily).
     ``lazy``: each chunk reads its own rays inside its branch, so the dead chunks read nothing;
     otherwise the chunks are the scan's inputs. Both the sink and the lazy reads are for programs
     that are not differentiated: transposed, a read adds a whole level's cotangents per chunk,
@@ -398,18 +411,27 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     chunks = -(-n // chunk)
     rays = _pad(rays, chunks * chunk)
     count = jnp.sum(rays.alive.astype(jnp.int32))
-    if lazy:
+    inplace = sink is not None and sink.rays is None
+    if inplace:  # the level's own slots receive its children (``_in_place``)
+        sink = sink._replace(rays=rays._replace(alive=None))
+    slice_ = lambda j, a: jax.lax.dynamic_slice_in_dim(a, j * chunk, chunk)
+    if inplace:
         split = None
-        read = lambda j, _: jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, j * chunk, chunk), rays)
+        # into memory first: every read of the slots is then done before the children overwrite them
+        read = lambda j, _, out: computed(lambda rs, j: jax.tree.map(lambda a: slice_(j, a), rs),
+                                          out.rays._replace(alive=rays.alive), j)
+    elif lazy:
+        split = None
+        read = lambda j, _, out: jax.tree.map(lambda a: slice_(j, a), rays)
     else:
         split = jax.tree.map(lambda a: a.reshape((chunks, chunk) + a.shape[1:]), rays)
-        read = lambda j, r: r
+        read = lambda j, r, out: r
     first = jax.tree.map(lambda a: a[:chunk], rays)
     shapes = None if place else jax.eval_shape(fn, first)[1]  # the children, stacked
 
     def live(carry, j, x):
         acc, out = carry
-        r = read(j, x)
+        r = read(j, x, out)
         contrib, children = fn(r)
         acc = acc.map(lambda a, c: a.at[r.sample].add(c), contrib)
         return (acc, out if place is None else place(out, children)), (None if place else children)
@@ -479,9 +501,12 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             # the scan's carry, differentiable after its first live chunk anyway: instantiated,
             # the scan is linearized once
             placed = plan.lazy and not last  # each chunk places its children (``_chunked``)
+            # one child per ray at most: each chunk's children fit in the slots already read
+            own = placed and not both and size == rays.alive.shape[0] and size % chunk == 0
+            sink = (_in_place(rays) if own else _sink(rays, size)) if placed else None
             radiance, out = _chunked(run, rays, chunk, radiance.map(lambda r: r + zero),
                                      (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
-                                     _sink(rays, size) if placed else None, plan.lazy)
+                                     sink, plan.lazy)
             if placed:
                 return _filled(out, nxt), radiance, out.dropped
             children = out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import re
 
 import jax
 import jax.numpy as jnp
@@ -145,10 +146,15 @@ def test_chunks_without_live_rays_compute_nothing():
 
     before = v3(np.full((n // 2, 3), 0.5))
     size = 400 + chunk  # room for one chunk's children past the capacity (``_place``)
-    for lazy in (False, True):
+    padded = -(-n // chunk) * chunk
+    # the children in a new level (read from the scan's inputs, or lazily), or over the level's own slots
+    for lazy, own in ((False, False), (True, False), (True, True)):
         calls.clear()
         run = lambda r, acc: I._chunked(level, r, chunk, acc, lambda s, br: I._place(s, br, 400),
-                                        I._sink(r, size), lazy)
+                                        I._in_place(r) if own else I._sink(r, size), lazy)
+        if own:  # no level-sized copy: the chunks write into the slots they read
+            hlo = jax.jit(run).lower(rays, before).compile().as_text()
+            assert not re.search(rf"= f64\[{padded}\]\{{0\}} copy\(", hlo)
         radiance, sink = jax.jit(run)(rays, before)
         jax.effects_barrier()
         assert len(calls) == -(-live // chunk)  # 5 chunks of 16 hold live rays
@@ -161,9 +167,11 @@ def test_chunks_without_live_rays_compute_nothing():
         whole, dropped = I._compact(I.Branches(rays.o, rays.sample, (rays.d,), (rays.w * 0.5,),
                                                (rays.alive & (rays.sample % 2 == 1),)), 400, size)
         assert int(np.sum(np.asarray(nxt.alive))) == 150 and float(sink.dropped) == float(dropped) == 0.0
+        assert nxt.alive.shape == ((padded,) if own else (size,))
         for a, b in zip(jax.tree.leaves(nxt), jax.tree.leaves(whole)):
             np.testing.assert_array_equal(np.asarray(a)[:150], np.asarray(b)[:150])
-        np.testing.assert_array_equal(np.asarray(nxt.alive), np.asarray(whole.alive))
+            assert np.isfinite(np.asarray(a)).all()  # the dead slots hold real rays
+        np.testing.assert_array_equal(np.asarray(nxt.alive)[:size], np.asarray(whole.alive))
 
 
 def test_compaction_keeps_order_interleaves_branches_and_reports_what_does_not_fit():
