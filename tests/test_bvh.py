@@ -316,3 +316,35 @@ def test_eta_of_a_glass_mesh_differentiates_on_every_route(accel):
     np.testing.assert_allclose(g[0], fd, rtol=1e-5)
     ref = jax.grad(lambda e: jnp.sum(jaxrt.render(s, {"m.eta": e, "m.rho_t": rho_t}, accel="brute") ** 2))(eta)
     np.testing.assert_allclose(g[0], ref, rtol=1e-8)
+
+
+def test_closest_hit_packs_kind_index_and_far_root_into_one_integer():
+    """``closest_hit`` computes the search once, into one integer per ray (``_pack``), and unpacks
+    the same kind, index and far-root flag as the search gives: spheres (rays from inside take the
+    far root), a plane and patches in one scene; and the packing round-trips at the largest
+    index it holds (2^28 - 1)."""
+    from jaxrt.geometry import MISS, PATCH, PLANE, SPHERE, _closest, _pack, _unpack, closest_hit
+
+    scene = jaxrt.scene_from_dict({
+        "format": 1, "camera": {"eye": [0, 0, 5], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 40, "width": 8, "height": 8},
+        "materials": {"m": {"rho": 0.5}},
+        "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1.0, "material": "m"},
+                   {"type": "sphere", "center": [1.5, 0, 0], "radius": 0.4, "material": "m"},
+                   {"type": "plane", "point": [0, -1.5, 0], "normal": [0, 1, 0], "material": "m"},
+                   {"type": "quad", "corner": [-3, -3, -3], "edge1": [6, 0, 0], "edge2": [0, 6, 0], "material": "m"},
+                   {"type": "triangle", "vertices": [[-3, -3, 3.5], [3, -3, 3.5], [0, 3, 3.5]], "material": "m"}],
+        "lights": []})
+    geom = jax.tree.map(jnp.asarray, scene.geometry)
+    o, d = rays(4000, 7, origin_box=1.2)  # some inside the big sphere, some outside everything
+    o, d = jaxrt._math.V3.of(o), jaxrt._math.V3.of(d)
+    hit = jax.jit(lambda o, d: closest_hit(geom, o, d, 1e-6))(o, d)
+    kind, index, far = jax.jit(lambda o, d: _closest(geom, *jaxrt.geometry._full(o, d), 1e-6, "brute"))(o, d)
+    for a, b in zip(hit, (kind, index, far)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    kinds = set(np.unique(np.asarray(kind)).tolist())
+    assert {MISS, SPHERE, PLANE, PATCH} <= kinds and np.asarray(far).any() and not np.asarray(far).all()
+    k = jnp.asarray([MISS, SPHERE, PLANE, PATCH, SPHERE], jnp.int32)
+    i = jnp.asarray([0, 1, 7, 2**28 - 1, 2**28 - 1], jnp.int32)
+    f = jnp.asarray([False, True, False, False, True])
+    for a, b in zip(_unpack(_pack(k, i, f)), (k, i, f)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -33,12 +33,11 @@ class Geometry(eqx.Module):
 
 
 class Hit(NamedTuple):
-    """Which surface a ray hits (no gradient)."""
+    """Which surface a ray hits (no gradient); where it hits is :class:`Surface`."""
 
     kind: Int[Array, " N"]
     index: Int[Array, " N"]
     far: Bool[Array, " N"]  # sphere: the far root (the ray starts inside)
-    t: Float[Array, " N"]
 
 
 class Surface(NamedTuple):
@@ -59,7 +58,22 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
     # computed into memory (``computed``): each consumer would otherwise recompute the whole
     # search; named, so a checkpointed level keeps the search's result for its backward pass
     # instead of searching again (``SEARCH``; ``jaxrt._integrator``)
-    return Hit(*checkpoint_name(computed(lambda g, o, d, tmin: _closest(g, o, d, tmin, accel), geom, o, d, tmin), SEARCH))
+    code = checkpoint_name(computed(lambda g, o, d, tmin: _pack(*_closest(g, o, d, tmin, accel)), geom, o, d, tmin), SEARCH)
+    return _unpack(code)
+
+
+def _pack(kind, index, far):
+    """The search's result as one integer per ray, ``8 * index + 4 * far + kind`` (indices below
+    2^28): XLA CPU
+    computes each output of a fusion in a loop of its own, which runs the whole search again
+    for each (measured, against a kind, an index, a far flag and the distance: the mirror
+    scene's forward render 0.87x the time at spp 16, 0.91x at spp 4, glass 0.96x, diffuse
+    0.96x). The rebuild (:func:`surface`) recomputes the distance, differentiably."""
+    return index * 8 + jnp.where(far, 4, 0) + kind
+
+
+def _unpack(code) -> Hit:
+    return Hit(code & 3, code >> 3, (code & 4) != 0)
 
 
 def _full(o: V3, d: V3):
@@ -90,7 +104,7 @@ def _closest(geom: Geometry, o: V3, d: V3, tmin, accel: str):
         tt, i = _patch.search(geom.patches, o, d, tmin, accel)
         better = tt < t
         t, kind, index = select(better, tt, t), select(better, PATCH, kind), select(better, i, index)
-    return kind, index.astype(jnp.int32), far & (kind == SPHERE), t
+    return kind, index.astype(jnp.int32), far & (kind == SPHERE)
 
 
 def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Array, " N"]:
