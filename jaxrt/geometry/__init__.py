@@ -65,9 +65,10 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
 def _pack(kind, index, far):
     """The search's result as one integer per ray, ``8 * index + 4 * far + kind`` (indices
     below 2^28): XLA CPU computes each output of a fusion in a loop of its own, which runs the
-    whole search again for each (measured, against a kind, an index, a far flag and the distance: the mirror
-    scene's forward render 0.87x the time at spp 16, 0.91x at spp 4, glass 0.96x, diffuse
-    0.96x). The rebuild (:func:`surface`) recomputes the distance, differentiably."""
+    whole search again for each (measured, against a kind, an index, a far flag and the
+    distance: the mirror scene's forward render 0.87x the time at spp 16, 0.91x at spp 4,
+    glass 0.96x, diffuse 0.96x). The rebuild (:func:`surface`) recomputes the distance,
+    differentiably."""
     return index * 8 + jnp.where(far, 4, 0) + kind
 
 
