@@ -45,6 +45,7 @@ import numpy as np
 
 from . import _lights, _shading
 from ._math import V3, SymbolicZero, computed, derivative_in_memory, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
+from ._linearize import forwarding
 from ._math import move as move_tangent
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
@@ -449,6 +450,7 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     return radiance, jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
 
+@forwarding  # reverse mode: the chunks' conditionals forward their operands as residuals
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample (:class:`~jaxrt._math.V3` of ``(N0,)``) and the path weight
     dropped by capacity limits.
