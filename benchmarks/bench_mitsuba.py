@@ -130,6 +130,35 @@ def timed(fn, seeds):
     return first, times, outs
 
 
+def timed_pair(fa, fb, seeds, min_s: float = 1.0):
+    """Two programs (a forward pass and its gradient) warmed up as :func:`timed` does, then called
+    alternately, once per remaining seed and then cycling over the seeds until both have run for
+    ``min_s`` together (at most 8 rounds of seeds): their ratio is taken under the same load.
+    Timed apart, five calls each, the diffuse scene's spp-4 gradient read 1.7-3.3x its forward
+    pass between runs (2.3x in 30 interleaved calls). Returns (first_a, first_b, times_a, times_b,
+    outputs of ``fb`` for ``seeds``)."""
+    firsts, outs = [], []
+    for f in (fa, fb):
+        t0 = time.perf_counter()
+        out = f(seeds[0])
+        firsts.append(time.perf_counter() - t0)
+        f(seeds[0])
+    outs.append(out)
+    ta, tb = [], []
+    rest = seeds[1:] or seeds
+    for k in range(8 * len(rest)):
+        s = rest[k % len(rest)]
+        for f, ts in ((fa, ta), (fb, tb)):
+            t0 = time.perf_counter()
+            out = f(s)
+            ts.append(time.perf_counter() - t0)
+            if f is fb and k < len(rest):
+                outs.append(out)
+        if k + 1 >= len(rest) and sum(ta) + sum(tb) >= min_s:
+            break
+    return firsts[0], firsts[1], ta, tb, outs
+
+
 def rmse(img, ref) -> float:
     return float(np.sqrt(np.mean((np.asarray(img, np.float64) - ref) ** 2)))
 
@@ -336,8 +365,8 @@ def measure_grads(name, doc, scene, ref, mits, repeats, log):
 
                 fwd = jax.jit(loss)
                 vg = jax.jit(jax.value_and_grad(loss))
-                f_first, f_times, _ = timed(lambda s: jax.block_until_ready(fwd(p0, s)), seeds)
-                g_first, g_times, outs = timed(lambda s: jax.block_until_ready(vg(p0, s)), seeds)
+                f_first, g_first, f_times, g_times, outs = timed_pair(
+                    lambda s: jax.block_until_ready(fwd(p0, s)), lambda s: jax.block_until_ready(vg(p0, s)), seeds)
             grad = [float(x) for k in paths for x in np.atleast_1d(np.asarray(outs[0][1][k]))]
             fm, gm = statistics.median(f_times), statistics.median(g_times)
             rows.append(dict(renderer="jaxrt", method="value_and_grad", params=list(paths), spp=spp,
@@ -349,7 +378,6 @@ def measure_grads(name, doc, scene, ref, mits, repeats, log):
             spec = ({"type": integ, "max_depth": mi_depth, "rr_depth": mi_depth + 1} if integ in ("prb", "path")
                     else {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0})
             sc, d = mits.scene(doc, spp, integrator=spec)
-            f_first, f_times, _ = timed(lambda s: mits.render(sc, s), seeds)
             params = mits.mi.traverse(sc)
             keys = {p: mits.keys(doc, d, p) for p in cfg["grad"]}
             for ks in keys.values():
@@ -372,7 +400,11 @@ def measure_grads(name, doc, scene, ref, mits, repeats, log):
                         dr.set_grad(params[k], 0)
                 return out
 
-            g_first, g_times, outs = timed(step, seeds)
+            def forward(seed):  # the same render, no gradient tracking
+                with dr.suspend_grad():
+                    return mits.render(sc, seed)
+
+            f_first, g_first, f_times, g_times, outs = timed_pair(forward, step, seeds)
             per_path, i = [], 0
             for p in cfg["grad"]:  # a material on several shapes: the sum of their gradients
                 n = len(keys[p])
