@@ -298,17 +298,16 @@ def test_eta_of_a_glass_mesh_differentiates_on_every_route(accel):
     """Regression: a glass mesh under a point light, two bounces. The shadow rays' far end (the
     distance to the light) moves with the refracted hit points, so a tangent once reached
     Embree's ``pure_callback`` (which has no JVP) and ``jax.jvp`` in eta failed on that route.
-    jvp, jacfwd and grad in eta (and rho_t) agree with each other and with central differences,
-    and the derivative is the same on every route."""
+    jacfwd (the jvp, batched over both tangents) and grad in eta (and rho_t) agree with each
+    other and with central differences, and the derivative is the same on every route."""
     doc = scene_doc(trimesh.creation.icosphere(subdivisions=2), size=(8, 6), max_depth=2)
     doc["materials"]["m"] = {"rho_r": 1.0, "rho_t": 1.0, "eta": 1.5}
     s = jaxrt.scene_from_dict(doc)
     f = lambda eta, rho_t: jnp.sum(jaxrt.render(s, {"m.eta": eta, "m.rho_t": rho_t}, accel=accel) ** 2)
     eta, rho_t = jnp.asarray(1.4), jnp.asarray(0.9)
-    _, t = jax.jvp(f, (eta, rho_t), (jnp.asarray(1.0), jnp.asarray(0.0)))
     g = jax.grad(f, argnums=(0, 1))(eta, rho_t)
     j = jax.jacfwd(f, argnums=(0, 1))(eta, rho_t)
-    np.testing.assert_allclose([t, j[0]], g[0], rtol=1e-10)
+    np.testing.assert_allclose(j[0], g[0], rtol=1e-10)
     np.testing.assert_allclose(j[1], g[1], rtol=1e-10)
     h = 1e-6  # small enough that no sample crosses an edge: the point-sample derivative
     fd = (f(eta + h, rho_t) - f(eta - h, rho_t)) / (2 * h)

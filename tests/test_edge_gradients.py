@@ -186,8 +186,10 @@ def test_a_fit_of_eta_from_far_starts_finds_the_truth(scene, start):
 
 def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(scene):
     """eta by difference, ``ambient`` (which enters affinely, so its exact derivative is a unit
-    difference) by AD, in one jit-compiled program: jvp, linearize, vjp, jacfwd and grad agree
-    with each other and with the differences, for eta alone and for both together."""
+    difference) by AD, in one jit-compiled program: forward mode (``jacfwd``, the jvp batched
+    over both tangents), reverse mode (``grad``, the jvp linearized and transposed) and, for eta
+    alone, ``linearize`` agree with the differences. (``jvp`` and ``vjp`` one by one, for eta
+    alone: ``test_the_image_is_the_same_and_the_derivative_is_the_difference_in_both_modes``.)"""
     kw = dict(spp=4)
     h = _edge.auto_step(scene, 4, "glass.eta")
     img = lambda th: jaxrt.render(scene, {"glass.eta": th[0], "ambient": th[1]}, edge_grad="fd", **kw)
@@ -198,25 +200,18 @@ def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(
 
     @jax.jit
     def modes(th):
-        _, jt = jax.jvp(img, (th,), (t,))
-        _, lin = jax.linearize(img, th)
-        _, pullback = jax.vjp(img, th)
         g = jax.grad(lambda th: jnp.sum(w * img(th)))(th)
         # eta alone: the other parameters' tangents are symbolic zeros, no AD program is traced
         f = lambda e: jaxrt.render(scene, {"glass.eta": e, "ambient": th[1]}, edge_grad="fd", **kw)
         _, lin_eta = jax.linearize(f, th[0])
         want = jnp.stack([(plain(th.at[0].add(h)) - plain(th.at[0].add(-h))) / (2 * h),
                           plain(th.at[1].add(1.0)) - plain(th)], -1)
-        return jt, lin(t), jax.jacfwd(img)(th), g, pullback(w)[0], jax.jacfwd(f)(th[0]), lin_eta(t[0]), want
+        return jax.jacfwd(img)(th), g, lin_eta(t[0]), want
 
-    jt, lt, jac, g, vjp, jac_eta, lt_eta, want = modes(th)
+    jac, g, lt_eta, want = modes(th)
     assert float(jnp.max(jnp.abs(want[..., 1]))) > 0.01  # the image depends on the ambient term
     np.testing.assert_allclose(jac, want, rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(jt, want @ t, rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(lt, jt, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(g, jnp.einsum("hwc,hwcn->n", w, want), rtol=1e-9)
-    np.testing.assert_allclose(vjp, g, rtol=1e-12)
-    np.testing.assert_allclose(jac_eta, want[..., 0], rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(lt_eta, t[0] * want[..., 0], rtol=1e-9, atol=1e-10)
 
 

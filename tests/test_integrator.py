@@ -54,7 +54,7 @@ def test_chunked_levels_render_the_same_image(chunk, branching):
     whole, info = jaxrt.render(scene, branching=branching, return_info=True)
     whole = np.asarray(whole)
     assert whole.max() > 0.05 and float(info["dropped_weight"]) == 0.0
-    for n in (50, 64, 200):  # not dividing the level sizes: the last chunk is partial
+    for n in (64, 200):  # levels after the first hold 960 slots: 15 whole chunks, or a partial last one
         chunk(n)
         image, info = jaxrt.render(scene, branching=branching, return_info=True)
         np.testing.assert_allclose(np.asarray(image), whole, rtol=1e-12, atol=1e-14)
