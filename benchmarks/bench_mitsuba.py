@@ -704,8 +704,8 @@ def report(res) -> str:
             out += ["", f"**Equal error, measured**: our spp {mt['target_spp']} RMSE is {mt['target_rmse']:.2e} in "
                     f"{_fmt_ms(o['time_ms'])} ms; Mitsuba's curve gives spp ~{mt['estimate_spp']:.0f}; rendered at spp "
                     + ", ".join(f"{t['spp']} ({_fmt_ms(t['time_ms'])} ms, RMSE {t['rmse']:.2e})" for t in mt["tries"])
-                    + f": Mitsuba needs spp {last['spp']} and {_fmt_ms(last['time_ms'])} ms, "
-                    f"{o['time_ms'] / last['time_ms']:.2f}x our time" + ("" if last["rmse"] <= mt["target_rmse"] * 1.02
+                    + f": Mitsuba needs spp {last['spp']} and {_fmt_ms(last['time_ms'])} ms; our time is "
+                    f"{o['time_ms'] / last['time_ms']:.2f}x Mitsuba's" + ("" if last["rmse"] <= mt["target_rmse"] * 1.02
                                                                          else " (still above our error)") + "."]
         if "verify" in s:
             g, c = s["verify"]["grid"], s["verify"]["converged"]
