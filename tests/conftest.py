@@ -2,11 +2,46 @@
 
 import gc
 import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+# Compiled programs are shared through a persistent compilation cache, one per test run (a fresh
+# folder made by the run's first process, inherited by the xdist workers and by every subprocess
+# a test starts: CLI runs, notebook kernels, the multi-device check). The suite compiles many of
+# the same programs in several places (the bundled scene's renders, after each module's
+# ``jax.clear_caches()``); a hit skips only XLA's compile of an identical program under the
+# same flags, so what runs is what would have been compiled. Measured: the suite's tests took
+# 14 min 9 s with it against 16 min 6-19 s without. ``JAXRT_TEST_CACHE=0`` turns it off; a
+# ``JAX_COMPILATION_CACHE_DIR`` already set is used as it is.
+CACHE_ENV = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput") or os.environ.get("JAXRT_TEST_CACHE") == "0" \
+            or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    folder = tempfile.mkdtemp(prefix="jaxrt-tests-xla-cache-")
+    config._jaxrt_cache = folder
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder  # before the workers start: they inherit it
+    for k, v in CACHE_ENV.items():
+        os.environ.setdefault(k, v)
+    # this process read jax's settings at import: set them here too (``-n 0`` runs tests here)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ[
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", int(os.environ[
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_jaxrt_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
