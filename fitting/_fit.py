@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import time
@@ -19,9 +18,9 @@ import optimistix as optx
 import jaxrt
 
 from . import _params
-from ._params import Component, FitError
+from ._params import Component, FitError, forward
 from ._report import Uncertainty, uncertainty
-from ._residuals import Problem, as_list, prepare_targets, solver_residual
+from ._residuals import Problem, as_list, prepare_targets
 
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
 _TAGS = frozenset()
@@ -64,6 +63,7 @@ class FitResult:
     residual_images: list = field(repr=False, default_factory=list)  # sqrt(w) (render - target) per view
     history_values: list = field(repr=False, default_factory=list)  # values by path after each step
     edge_grad: list = field(default_factory=list)  # paths differentiated as the pixel (see fit's edge_grad)
+    timing: dict = field(default_factory=dict)  # where the time went (see fit)
 
     @property
     def loss(self) -> float:
@@ -79,6 +79,7 @@ class FitResult:
             "success": self.success, "warnings": self.warnings, "loss": self.loss, "cond": self.cond,
             "cond_scaled": self.cond_scaled, "covariance": self.covariance, "components": self.components,
             "sigma": self.sigma, "n_residuals": self.n_residuals, "edge_grad": self.edge_grad,
+            "timing": self.timing,
         }
 
 
@@ -94,28 +95,37 @@ def _result_text(result) -> str:
     return optx.RESULTS[result] or "successful"
 
 
-class _OptxDriver:
-    """An optimistix solver stepped from Python: one compiled ``step`` reused for every iteration and fit.
+def _model(u, args):
+    """The residual's first-order model around the point the host evaluated: at ``u == u_eval``
+    its value is ``r`` and its Jacobian ``J dx/du`` exactly, and that is the only point at which
+    an optimistix step evaluates its function (``state.y_eval``)."""
+    u_eval, r, J, kind, lo, hi = args
+    return r + J @ (forward(u, kind, lo, hi) - forward(u_eval, kind, lo, hi))
 
-    ``fn`` returns residuals (least-squares solvers) or the scalar loss (minimisers).
+
+class _Stepper:
+    """An optimistix solver stepped from Python, the renderer evaluated outside its programs.
+
+    Each step, the host evaluates residual and Jacobian at the point the solver asks for
+    (``state.y_eval``) with the view programs, and the compiled ``step`` sees them through
+    :func:`_model`. ``init`` and ``step`` depend only on (solver, n, k, dtype): compiled once,
+    and, holding no host callback, kept in the persistent compilation cache like the renders.
     """
 
-    def __init__(self, solver, fn, least_squares: bool):
-        self.solver, self.fn, self.least_squares = solver, fn, least_squares
+    def __init__(self, solver, least_squares: bool):
+        self.solver, self.least_squares = solver, least_squares
 
-    def _metrics(self, y, args, state):
-        """(loss, gradient) at the accepted iterate ``y``: read from the solver's state where it keeps them
-        (Gauss-Newton family: residual and Jacobian; quasi-Newton: value and gradient), else recomputed."""
-        info = getattr(state, "f_info", None)
-        if self.least_squares and hasattr(info, "residual") and hasattr(info, "jac"):
+    def fn(self, u, args):
+        res = _model(u, args)
+        return (res if self.least_squares else 0.5 * jnp.sum(res ** 2)), None
+
+    def _metrics(self, state):
+        """(loss, gradient) at the accepted iterate, from the solver's state (Gauss-Newton family:
+        residual and Jacobian; quasi-Newton: value and gradient)."""
+        info = state.f_info
+        if self.least_squares:
             return 0.5 * jnp.sum(info.residual ** 2), info.jac.transpose().mv(info.residual)
-        if not self.least_squares and hasattr(info, "f") and hasattr(info, "grad"):
-            return info.f, info.grad
-
-        def loss(u):
-            out, _ = self.fn(u, args)
-            return 0.5 * jnp.sum(out ** 2) if self.least_squares else out
-        return jax.value_and_grad(loss)(y)
+        return info.f, info.grad
 
     @eqx.filter_jit
     def init(self, y, args):
@@ -129,82 +139,37 @@ class _OptxDriver:
         terminate, result = self.solver.terminate(self.fn, new_y, args, {}, state, _TAGS)
         finite = jnp.all(jnp.isfinite(new_y))
         result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
-        loss, grad = self._metrics(new_y, args, state)
+        loss, grad = self._metrics(state)
         return new_y, eqx.partition(state, eqx.is_array)[0], terminate, result, loss, jnp.linalg.norm(grad)
-
-    def run(self, y0, args, max_steps, on_step):
-        state = self.init(y0, args)
-        dynamic, static = eqx.partition(state, eqx.is_array)
-        y = y0
-        for _ in range(max_steps):
-            new_y, dynamic, terminate, result, loss, gnorm = self.step(y, dynamic, static, args)
-            if not on_step(np.asarray(new_y), float(loss), float(gnorm)):
-                return "interrupted"
-            y = new_y
-            if bool(terminate) or not bool(result == optx.RESULTS.successful):
-                return _result_text(result)
-        return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
-
-
-class _AdamDriver:
-    """optax.adam on the same loss, with optimistix's Cauchy termination on (u, loss)."""
-
-    def __init__(self, learning_rate, rtol, atol, fn):
-        self.opt, self.rtol, self.atol, self.fn = optax.adam(learning_rate), rtol, atol, fn
-
-    def _loss(self, u, args):
-        r, _ = self.fn(u, args)
-        return 0.5 * jnp.sum(r ** 2)
-
-    @eqx.filter_jit
-    def value_and_grad(self, u, args):
-        return jax.value_and_grad(self._loss)(u, args)
-
-    @eqx.filter_jit
-    def step(self, u, grad, opt_state, args):
-        updates, opt_state = self.opt.update(grad, opt_state, u)
-        new_u = optax.apply_updates(u, updates)
-        loss, new_grad = jax.value_and_grad(self._loss)(new_u, args)
-        return new_u, new_grad, opt_state, loss
-
-    def run(self, y0, args, max_steps, on_step):
-        u = jnp.asarray(y0)
-        loss, grad = self.value_and_grad(u, args)
-        opt_state = self.opt.init(u)
-        for _ in range(max_steps):
-            new_u, grad, opt_state, new_loss = self.step(u, grad, opt_state, args)
-            if not on_step(np.asarray(new_u), float(new_loss), float(jnp.linalg.norm(grad))):
-                return "interrupted"
-            if not bool(jnp.all(jnp.isfinite(new_u))) or not math.isfinite(float(new_loss)):
-                return _result_text(optx.RESULTS.nonfinite)
-            du = np.abs(np.asarray(new_u - u))
-            y_ok = np.max(du / (self.atol + self.rtol * np.abs(np.asarray(new_u)))) < 1
-            f_ok = abs(float(new_loss - loss)) < self.atol + self.rtol * abs(float(loss))
-            u, loss = new_u, new_loss
-            if y_ok and f_ok:
-                return _result_text(optx.RESULTS.successful)
-        return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
 
 
 @functools.lru_cache(maxsize=32)
-def _driver(solver: str, rtol: float, atol: float, learning_rate: float, n: int, k: int, dtype: str):
-    fn = solver_residual(n, k, dtype)
-    if solver == "adam":
-        return _AdamDriver(learning_rate, rtol, atol, fn)
+def _stepper(solver: str, rtol: float, atol: float) -> _Stepper:
     if solver == "bfgs":
-        def loss(u, args):
-            r, _ = fn(u, args)
-            return 0.5 * jnp.sum(r ** 2), None
-        return _OptxDriver(optx.BFGS(rtol, atol), loss, least_squares=False)
+        return _Stepper(optx.BFGS(rtol, atol), least_squares=False)
     cls = {"lm": optx.LevenbergMarquardt, "gauss-newton": optx.GaussNewton, "dogleg": optx.Dogleg}[solver]
-    return _OptxDriver(cls(rtol, atol), fn, least_squares=True)
+    return _Stepper(cls(rtol, atol), least_squares=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _adam(learning_rate: float):
+    opt = optax.adam(learning_rate)
+
+    @jax.jit
+    def update(u, grad, opt_state):
+        updates, opt_state = opt.update(grad, opt_state, u)
+        return optax.apply_updates(u, updates), opt_state
+
+    return opt, update
 
 
 # ----------------------------------------------------------------------------- fit
 
 
 EDGE_GRAD = ("auto", "ad")
-POLISH_RTOL, POLISH_ATOL = 1e-3, 1e-6  # where the pixel-derivative phase of an "auto" fit hands over
+SWITCH_RATIO, CRAWL = 0.5, 3  # see _Run.maybe_switch
+POLISH_RTOL, POLISH_ATOL = 1e-3, 1e-6  # ... where the pixel derivative's solve has converged
+LANDING_CHECKS = 2  # at most this many jumps off a stationary point of the point-sampled loss
 
 
 def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[str, ...]:
@@ -212,8 +177,8 @@ def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[
     materials that refract in some view (``rho_t`` non-zero or fitted), when the pixels are
     antialiased (more than one sample per pixel in every view). With one sample per pixel the
     pixel *is* the point sample: a difference would only count single samples jumping across
-    edges, and plain AD fits better (``fitting demo``: 9.6e-5 relative error of ``glass.eta``
-    with AD, 3.9e-4 with differences, at spp 1; 1.7e-6 with differences at spp 4)."""
+    edges, and plain AD fits better (``fitting demo`` at spp 1: 9.6e-5 relative error of
+    ``glass.eta`` with AD, 3.9e-4 with differences)."""
     if any((s.settings.spp if spp is None else int(spp)) <= 1 for s in scenes):
         return ()
     fitted = {c.base for c in comps}
@@ -227,17 +192,206 @@ def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[
     return tuple(out)
 
 
-def _auto_paths(scene, params, bounds, spp) -> tuple[str, ...]:
-    """:func:`edge_paths` from :func:`fit`'s raw arguments; () where they are bad (the fit then
-    reports that itself)."""
-    try:
-        scenes = as_list(scene, "scene")
-        if not all(isinstance(s, jaxrt.Scene) for s in scenes):
-            return ()
-        names = list(params) if not isinstance(params, str) else [params]
-        return edge_paths(scenes, _params.components(names, scenes[0].params, bounds), spp)
-    except (FitError, ValueError, TypeError, KeyError):
-        return ()
+class _Run:
+    """The host side of one solve: evaluations, the derivative in use, history, best iterate, timing."""
+
+    def __init__(self, problem, comps, callback, t0):
+        self.problem, self.comps, self.callback, self.t0 = problem, comps, callback, t0
+        self.pixel = bool(problem.edge_paths)  # start with the pixel derivative where there is one
+        self.switched_at = None
+        self.crawl, self.last_d = 0, None  # accepted crawling steps in a row, the last eta step (maybe_switch)
+        self.solver_s = 0.0
+        self.hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
+        self.best_u, self.best_loss, self.last_u = None, math.inf, None
+
+    def evaluate(self, u, pixel=None):
+        return self.problem.evaluate(_params.to_user(self.comps, u), self.pixel if pixel is None else pixel)
+
+    def record(self, u, loss, gnorm):
+        u = np.asarray(u, np.float64)
+        step_size = 0.0 if self.last_u is None else float(np.linalg.norm(u - self.last_u))
+        self.last_u = u
+        if loss < self.best_loss:
+            self.best_u, self.best_loss = u, loss
+        values = _params.by_path(self.comps, _params.to_user(self.comps, u))
+        elapsed = time.perf_counter() - self.t0
+        for key, v in zip(("loss", "grad", "step", "elapsed", "values"), (loss, gnorm, step_size, elapsed, values)):
+            self.hist[key].append(v)
+        if self.callback is not None and len(self.hist["loss"]) > 1:
+            self.callback(Iteration(len(self.hist["loss"]) - 1, loss, gnorm, step_size, elapsed, values))
+
+    def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged) -> bool:
+        """Hand over from the pixel derivative to plain AD (for good) where the former has done its
+        part; True when it does. The pixel derivative leads into the right basin from far starts,
+        but near the optimum it is steeper than the slope of the sampled loss and the steps crawl
+        (the loss falling ~15% a step for 18 steps in ``fitting demo``), where plain AD converges
+        quadratically. The hand-over: ``CRAWL`` accepted steps in a row, each lowering the loss by
+        less than half (``SWITCH_RATIO``) while eta moves less than its difference step (finer
+        than the difference resolves) and less than, in the direction of, its last step (linear
+        convergence; a rejected step in between means the trust region, not the optimum, keeps
+        the steps small), or the pixel phase converging at ``POLISH_RTOL`` (the
+        difference resolves eta to about its step), or the solver converging."""
+        if not self.pixel:
+            return False
+        accepted = bool(np.any(x_new != x_old))
+        if not accepted:
+            self.crawl, self.last_d = 0, None
+            if not converged:
+                return False
+        cols = self.problem.edge_columns
+        d = np.asarray([x_new[c] - x_old[c] for c in cols])
+        small = all(abs(di) < self.problem.steps[p] for di, p in zip(d, self.problem.edge_paths))
+        # linear convergence: each eta step shorter than the last and in the same direction
+        shrinking = self.last_d is not None and bool(np.all(d * self.last_d > 0) and np.all(abs(d) < abs(self.last_d)))
+        self.crawl = self.crawl + 1 if accepted and small and shrinking and loss_new > SWITCH_RATIO * loss_old else 0
+        if accepted:
+            self.last_d = d
+        loose = accepted and np.all(np.abs(x_new - x_old) <= POLISH_ATOL + POLISH_RTOL * np.abs(x_new)) \
+            and abs(loss_old - loss_new) <= POLISH_ATOL + POLISH_RTOL * abs(loss_new)
+        if converged or loose or self.crawl >= CRAWL:
+            self.pixel = False
+            self.switched_at = len(self.hist["loss"]) - 1
+            return True
+        return False
+
+    def land(self, u, ev, rtol):
+        """A landing check at a stationary point of plain AD: the Gauss-Newton step of the pixel
+        derivative, and the loss along it at 1, 2, 4, ... times its length up to twice the
+        difference step. Returns a point of lower loss (the solve goes on from there) or None.
+
+        Plain AD is the exact derivative of the point-sampled loss between sample crossings, and
+        stops where a piece of it is stationary: near the optimum, a few samples that crossed an
+        edge make such a piece a false minimum (8.7e-5 off eta on a glass sphere, issue 23). The
+        pixel derivative sees across the crossings; at the true optimum its step is ~0 or leads
+        nowhere lower."""
+        p = self.problem
+        evp = self.evaluate(u, pixel=True)
+        J = evp.J
+        scale = np.linalg.norm(J, axis=0)
+        scale[scale == 0] = 1.0
+        delta = np.linalg.lstsq(J / scale, -evp.r, rcond=None)[0] / scale
+        x = _params.to_user(self.comps, u)
+        cols = p.edge_columns
+        d_eta = np.abs(delta[cols])
+        if np.all(d_eta <= 0.1 * rtol * np.abs(x[cols])):
+            return None
+        best = (ev.loss, None)
+        t = 1.0
+        while np.all(t * d_eta <= 2.0 * np.array([p.steps[q] for q in p.edge_paths])) or t == 1.0:
+            xt = np.array([c.constraint.inside(v) for c, v in zip(self.comps, x + t * delta)])
+            ut = _params.to_unconstrained(self.comps, xt)
+            evt = self.evaluate(ut, pixel=False)
+            if evt.loss < best[0]:
+                best = (evt.loss, (ut, evt))
+            t *= 2.0
+            if t > 2.0 ** 12:
+                break
+        return best[1]
+
+    def timing(self, stepper_s: float) -> dict:
+        t = dict(self.problem.timing)
+        t["solver_s"] = stepper_s
+        t["steps"] = max(0, len(self.hist["loss"]) - 1)
+        t["per_step_render_s"] = t["render_s"] / max(1, t["calls"])
+        t["pixel_steps"] = self.switched_at if self.switched_at is not None else (
+            t["steps"] if self.problem.edge_paths else 0)
+        return t
+
+
+def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rtol: float) -> str:
+    kind, lo, hi = consts
+
+    def pack(u_eval, ev):
+        return (u_eval, jnp.asarray(ev.r), jnp.asarray(ev.J), kind, lo, hi)
+
+    def start(u, ev):
+        with jaxrt.CompileCounter() as c:
+            ts = time.perf_counter()
+            state = stepper.init(u, pack(u, ev))
+            run.solver_s += 0.0 if c.programs else time.perf_counter() - ts
+        return eqx.partition(state, eqx.is_array)
+
+    u0 = jnp.asarray(u0)
+    dynamic, static = start(u0, ev0)
+    y, ev, landings, steps, fresh = u0, ev0, 0, 0, True
+    while steps < max_steps:
+        u_eval = dynamic.y_eval
+        if not fresh:
+            ev = run.evaluate(u_eval)
+        ts = time.perf_counter()
+        with jaxrt.CompileCounter() as c:
+            new_y, dynamic, terminate, result, loss, gnorm = stepper.step(y, dynamic, static, pack(u_eval, ev))
+            loss, gnorm = float(loss), float(gnorm)
+        run.solver_s += 0.0 if c.programs else time.perf_counter() - ts
+        steps += 1
+        x_old, x_new = _params.to_user(run.comps, np.asarray(y)), _params.to_user(run.comps, np.asarray(new_y))
+        loss_old = run.hist["loss"][-1]
+        if not fresh:  # optimistix's first step only evaluates the start: not an iterate of its own
+            run.record(new_y, loss, gnorm)
+        else:
+            steps -= 1
+        fresh = False
+        if not bool(result == optx.RESULTS.successful):
+            return _result_text(result)
+        was_pixel = run.pixel
+        switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate))
+        y = new_y
+        if switched:
+            # a fresh trust region for the new derivative: the pixel phase's grew on steps that the
+            # AD model would overshoot (8 rejected steps in a row in ``fitting demo``); the
+            # evaluation at the new iterate has the plain-AD Jacobian too
+            same = np.array_equal(np.asarray(u_eval), np.asarray(y))
+            ev = ev.plain() if same else run.evaluate(np.asarray(y))
+            dynamic, static = start(y, ev)
+            fresh = True
+            continue
+        if bool(terminate):
+            if was_pixel:
+                continue  # the pixel derivative's optimum: plain AD polishes from here
+            if run.problem.edge_paths and landings < LANDING_CHECKS and steps < max_steps:
+                landings += 1
+                jump = run.land(np.asarray(y), run.evaluate(np.asarray(y)), rtol)
+                if jump is not None:
+                    u_j, ev_j = jump
+                    u_j = jnp.asarray(u_j, y.dtype)
+                    run.record(u_j, ev_j.loss, float(np.linalg.norm(_grad(run.comps, u_j, ev_j))))
+                    steps += 1
+                    dynamic, static = start(u_j, ev_j)
+                    y, ev, fresh = u_j, ev_j, True
+                    continue
+            return _result_text(result)
+    return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
+
+
+def _solve_adam(run: _Run, learning_rate: float, u0, ev0, max_steps: int, rtol: float, atol: float) -> str:
+    """optax.adam on the same loss, with optimistix's Cauchy termination on (u, loss)."""
+    opt, update = _adam(float(learning_rate))
+    u, ev = jnp.asarray(u0), ev0
+    opt_state = opt.init(u)
+    loss = ev.loss
+    for _ in range(max_steps):
+        ts = time.perf_counter()
+        new_u, opt_state = update(u, jnp.asarray(_grad(run.comps, u, ev), u.dtype), opt_state)
+        run.solver_s += time.perf_counter() - ts
+        if not bool(jnp.all(jnp.isfinite(new_u))):
+            return _result_text(optx.RESULTS.nonfinite)
+        ev = run.evaluate(np.asarray(new_u))
+        new_loss = ev.loss
+        run.record(new_u, new_loss, float(np.linalg.norm(_grad(run.comps, new_u, ev))))
+        if not math.isfinite(new_loss):
+            return _result_text(optx.RESULTS.nonfinite)
+        du = np.abs(np.asarray(new_u - u))
+        y_ok = np.max(du / (atol + rtol * np.abs(np.asarray(new_u)))) < 1
+        f_ok = abs(new_loss - loss) < atol + rtol * abs(loss)
+        u, loss = new_u, new_loss
+        if y_ok and f_ok:
+            return _result_text(optx.RESULTS.successful)
+    return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
+
+
+def _grad(comps, u, ev) -> np.ndarray:
+    """The loss gradient in the solver's variables: ``(J dx/du)^T r``."""
+    return (ev.J * _dxdu(comps, u)).T @ ev.r
 
 
 def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Optional[Mapping[str, Any]] = None,
@@ -269,66 +423,24 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
 
     ``edge_grad``: the derivative in ``eta``. ``"auto"`` (default): every fitted ``eta`` of a
     material that refracts (``rho_t`` non-zero or fitted) is differentiated as the pixel, not the
-    point sample (``jaxrt.render(..., edge_grad=...)``: a central difference of the antialiased
-    image with common samples, so the motion of edges seen through the glass is in the Jacobian;
-    plain AD misses it and stops at false stationary points) when the render has more than one
-    sample per pixel; other parameters, and ``eta`` of a material that only reflects (Fresnel
-    weights, smooth), keep exact AD (:func:`edge_paths`). The solve then runs in two phases: with
-    the pixel's derivative (that of the antialiased loss, which sees the edges move: it leads into
-    the right basin from far starts), then, from its result, with plain AD, which is the exact
-    derivative of the sampled loss between sample crossings and so converges quickly there
-    (the pixel's derivative alone crawls the last 1e-4: near the optimum it is larger than the
-    slope of the sampled loss). The first phase stops at ``rtol`` 1e-3 (its derivative resolves
-    ``eta`` to about its difference step), the second at ``rtol``; each takes at most ``max_steps``
-    steps; the result with the lower loss is returned, with both phases' history (on the scene of
-    tests/test_edge_gradients.py, from starts 1.1 to 2.5: the truth to 1e-10 in 15 to 38 steps,
-    where plain AD stops 0.5 to 1.0 away from 3 of 5 starts). ``"ad"``: plain AD for every parameter.
+    point sample, when the render has more than one sample per pixel (:func:`edge_paths`): the
+    central difference of the antialiased image with common samples, which sees the edges seen
+    through the glass move (plain AD misses that motion and stops at false stationary points far
+    from the truth). One solve, one compiled program: the pixel derivative leads into the basin;
+    once a step lowers the loss by less than half while eta moves less than the difference step
+    (or the solver converges), plain AD takes over for good, the exact derivative of the sampled
+    loss between sample crossings, which converges quadratically there; where plain AD
+    converges, a landing check (:meth:`_Run.land`) looks along the pixel derivative's step for a
+    lower loss and goes on from there if it finds one (at most ``LANDING_CHECKS`` times).
+    ``"ad"``: plain AD for every parameter.
+
+    ``result.timing`` says where the time went: set-up, the first call of each program
+    (compile, or load from the persistent cache), per-step render and solver time.
 
     Raises :class:`FitError` (a ``ValueError`` with a one-line message) on bad input, including
     a parameter that no pixel depends on at the start. Ctrl-C during the iterations stops them
     and returns the best result so far (``result == "interrupted"``).
     """
-    kw = dict(solver=solver, mask=mask, weights=weights, spp=spp, max_depth=max_depth,
-              noise_sigma=noise_sigma, bounds=bounds, learning_rate=learning_rate, render_options=render_options)
-    t0 = time.perf_counter()
-    # the first phase only has to reach the basin: its derivative resolves eta to about its
-    # difference step (1e-2 at spp 4), so it stops at a looser tolerance (POLISH_RTOL)
-    loose = dict(rtol=rtol, atol=atol)
-    if edge_grad == "auto" and _auto_paths(scene, params, bounds, spp):
-        loose = dict(rtol=max(POLISH_RTOL, rtol or 0.0), atol=max(POLISH_ATOL, atol or 0.0))
-    first = _fit_once(scene, targets, params, init=init, max_steps=max_steps, callback=callback,
-                      edge_grad=edge_grad, **kw, **loose)
-    if not first.edge_grad or first.result == "interrupted":
-        return first
-    offset = first.steps
-
-    def shifted(it):
-        if callback is not None:
-            callback(it._replace(step=it.step + offset, elapsed=it.elapsed + first.wall_time_s))
-
-    second = _fit_once(scene, targets, params, init=first.recovered, max_steps=max_steps, callback=shifted,
-                       edge_grad="ad", rtol=rtol, atol=atol, **kw)
-    if second.loss > first.loss:  # the polish found nothing lower: keep the first phase's answer
-        first.warnings.append("the plain-AD polish did not lower the loss; kept the result of the pixel derivative")
-        first.wall_time_s = time.perf_counter() - t0
-        return first
-    out = dataclasses.replace(second, initial=first.initial, edge_grad=first.edge_grad)
-    out.loss_history = first.loss_history + second.loss_history[1:]
-    out.grad_norm_history = first.grad_norm_history + second.grad_norm_history[1:]
-    out.step_size_history = first.step_size_history + second.step_size_history[1:]
-    out.elapsed_history = first.elapsed_history + [e + first.wall_time_s for e in second.elapsed_history[1:]]
-    out.history_values = first.history_values + second.history_values[1:]
-    out.steps = first.steps + second.steps
-    out.wall_time_s = time.perf_counter() - t0
-    return out
-
-
-def _fit_once(scene, targets, params: Sequence[str], *, solver: str, init: Optional[Mapping[str, Any]],
-              mask, weights, max_steps: int, rtol: Optional[float], atol: Optional[float], spp: Optional[int],
-              max_depth: Optional[int], noise_sigma: Optional[float], callback: Optional[Callable[[Iteration], Any]],
-              bounds: Optional[Mapping[str, Any]], learning_rate: float, render_options: Optional[Mapping[str, Any]],
-              edge_grad: str) -> FitResult:
-    """:func:`fit` with one derivative throughout (``edge_grad``: ``"auto"``, ``"ad"``)."""
     t0 = time.perf_counter()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
@@ -362,57 +474,32 @@ def _fit_once(scene, targets, params: Sequence[str], *, solver: str, init: Optio
     render_kw.update(spp=spp, max_depth=max_depth)
     if edge_grad not in EDGE_GRAD:
         raise FitError(f"edge_grad must be one of {', '.join(EDGE_GRAD)}, got {edge_grad!r}")
-    if edge_grad == "auto":
-        paths = edge_paths(scenes, comps, spp)
-        if paths:
-            render_kw["edge_grad"] = paths
+    paths = edge_paths(scenes, comps, spp) if edge_grad == "auto" else ()
     try:
-        problem = Problem(scenes, comps, tgts, sqrtws, render_kw)
-        ev0 = problem.evaluate(x0)
+        problem = Problem(scenes, comps, tgts, sqrtws, render_kw, paths)
+        setup_s = time.perf_counter() - t0
+        ev0 = problem.evaluate(x0, pixel=bool(paths))
     except ValueError as e:  # jaxrt's checks of spp, max_depth, sampler, ...
         raise FitError(str(e)) from None
     _check_start(ev0, comps)
 
     kind, lo, hi = _params.constraint_arrays(comps)
     dtype = problem.dtype
-    # The solvers' own arithmetic is tiny (a QR of n x k): it runs on the CPU, and its host callback runs the
-    # renderer on the default device, so an accelerator is never re-entered from inside its own program.
-    cpu = jax.devices("cpu")[0]
-    args = jax.device_put((np.int32(problem.token), kind, lo.astype(dtype), hi.astype(dtype)), cpu)
-    u0 = jax.device_put(_params.to_unconstrained(comps, x0).astype(dtype), cpu)
-    driver = _driver(solver, rtol, atol, float(learning_rate), problem.n, len(comps), np.dtype(dtype).name)
-
-    hist = {"loss": [ev0.loss], "grad": [float(np.linalg.norm((ev0.J * _dxdu(comps, u0)).T @ ev0.r))],
-            "step": [0.0], "elapsed": [time.perf_counter() - t0], "values": [_params.by_path(comps, x0)]}
-    best = {"u": np.asarray(u0), "loss": ev0.loss}
-    last = {"u": np.asarray(u0)}
-
-    def on_step(u, loss, gnorm):
-        if problem.interrupted or not np.all(np.isfinite(u)):
-            return not problem.interrupted
-        values = _params.to_user(comps, u)
-        step_size = float(np.linalg.norm(u - last["u"]))
-        last["u"] = u
-        if loss < best["loss"]:
-            best.update(u=u, loss=loss)
-        it = Iteration(len(hist["loss"]), loss, gnorm, step_size, time.perf_counter() - t0,
-                       _params.by_path(comps, values))
-        hist["loss"].append(loss), hist["grad"].append(gnorm), hist["step"].append(step_size)
-        hist["elapsed"].append(it.elapsed), hist["values"].append(it.values)
-        if callback is not None:
-            callback(it)
-        return True
-
-    with problem:
-        try:
-            result = driver.run(u0, args, int(max_steps), on_step)
-        except KeyboardInterrupt:
-            result = "interrupted"
-        if problem.interrupted:
-            result = "interrupted"
+    consts = (jnp.asarray(kind), jnp.asarray(lo, dtype), jnp.asarray(hi, dtype))
+    u0 = _params.to_unconstrained(comps, x0).astype(dtype)
+    run = _Run(problem, comps, callback, t0)
+    run.record(u0, ev0.loss, float(np.linalg.norm(_grad(comps, u0, ev0))))
+    try:
+        if solver == "adam":
+            result = _solve_adam(run, learning_rate, u0, ev0, int(max_steps), rtol, atol)
+        else:
+            result = _solve_optx(run, _stepper(solver, rtol, atol), u0, ev0, consts, int(max_steps), rtol)
+    except KeyboardInterrupt:
+        result = "interrupted"
+    hist = run.hist
     if result == "interrupted":
         warnings.append(f"interrupted after {len(hist['loss']) - 1} steps; reporting the best iterate so far")
-    x_hat = _params.to_user(comps, best["u"])
+    x_hat = _params.to_user(comps, run.best_u)
     try:
         ev = problem.evaluate(x_hat)
         unc = uncertainty(ev, comps, problem.n_used, noise_sigma, tgts, sqrtws)
@@ -427,6 +514,9 @@ def _fit_once(scene, targets, params: Sequence[str], *, solver: str, init: Optio
     if not success and result != "interrupted":
         warnings.append(f"the solver stopped without converging ({result.split(':')[0]}) after "
                         f"{len(hist['loss']) - 1} steps")
+    timing = run.timing(run.solver_s)
+    timing["setup_s"] = setup_s
+    timing["total_s"] = time.perf_counter() - t0
     return FitResult(
         recovered=_params.by_path(comps, x_hat), initial=_params.by_path(comps, x0),
         stderr=_params.by_path(comps, unc.stderr), loss_history=hist["loss"], grad_norm_history=hist["grad"],
@@ -435,7 +525,7 @@ def _fit_once(scene, targets, params: Sequence[str], *, solver: str, init: Optio
         cond=unc.cond, cond_scaled=unc.cond_scaled, covariance=unc.covariance, components=[c.name for c in comps],
         sigma=unc.sigma, n_residuals=problem.n_used,
         residual_images=problem.images(ev) if ev is not None else [], history_values=hist["values"],
-        edge_grad=list(render_kw.get("edge_grad", ())),
+        edge_grad=list(paths), timing=timing,
     )
 
 

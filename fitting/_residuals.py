@@ -1,17 +1,19 @@
 """Residuals ``sqrt(w) (render - target)`` per pixel and channel, and their forward-mode Jacobian.
 
-Two layers, so that compilation is paid once per scene, not once per fit or per solver:
+The *view program* (one per scene content, varied parameter set and render options) is
+``x -> (r, J, D, dropped)``: the residual, ``J = jacfwd(r)`` in user units, and, when asked at
+run time, the pixel derivative ``D`` of the refracting ``eta`` paths (:func:`view_program`).
+It is the expensive program (the whole renderer and its JVP); it is cached by the scene's
+content, so fits with other start values, other solvers or other parameters of the same scene
+reuse it, and JAX's persistent cache (:func:`jaxrt.enable_cache`) keeps it between processes.
+``x`` is padded with inert slots: to a multiple of 4, or to the size of an already compiled
+program when that costs at most twice the tangents (a compile takes seconds, a spare tangent
+milliseconds).
 
-* the *view program* (one per scene content, varied parameter set and render options):
-  ``x -> (r, J, dropped)`` with ``J = jacfwd(r)``, in user units. It is the expensive program
-  (the whole renderer and its JVP) and it is cached by the scene's content, so fits with other
-  start values, other solvers or other parameters of the same scene reuse it. ``x`` is padded
-  with inert slots: to a multiple of 4, or to the size of an already compiled program when that
-  costs at most twice the tangents (a compile takes seconds, a spare tangent microseconds);
-* the *solver residual* ``u -> r(x(u))`` that the optimistix solvers trace: the constraint maps
-  plus a ``jax.pure_callback`` into the view programs, wrapped in a ``jax.custom_jvp`` whose
-  tangent is ``J @ dx``. Solvers therefore compile in about a second and see exactly the
-  forward-mode Jacobian of the renderer.
+The solvers never call the renderer from inside their programs: :class:`Problem` evaluates
+``(r, J)`` at the point the solver asks for, and the solver's step sees the first-order model
+around it (``fitting._fit``), which has exactly that value and Jacobian there. So the solver
+programs hold no host callback and are cached on disk like the view programs.
 """
 
 from __future__ import annotations
@@ -19,10 +21,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import itertools
 import math
 import os
-import threading
+import time
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -198,23 +199,52 @@ def padded(k: int, compiled=()) -> int:
 
 
 @functools.lru_cache(maxsize=32)
-def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple):
-    """``(x, idx, base, target, sqrtw) -> (r, J, dropped)`` for one view, jit-compiled (cached)."""
+def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tuple = ()):
+    """``(x, idx, base, target, sqrtw, pixel) -> (r, J, D, dropped)`` for one view, jit-compiled (cached).
+
+    ``J = jacfwd(r)`` (plain AD: the derivative of the point samples). ``edges`` lists the
+    offsets of the ``eta`` entries whose *pixel* derivative ``D`` (one column each) is the
+    central difference of the antialiased residual with common samples,
+    ``(r(eta + h) - r(eta - h)) / 2h`` (see :mod:`jaxrt._edge`; ``h`` from ``steps``, one per
+    edge, an argument: any step, one program), computed only where ``pixel`` is
+    true (a ``lax.cond`` on an argument: zeros otherwise, at no cost), with both renders from
+    one renderer body (``lax.map``). So one compiled program serves the value, the Jacobian and
+    the pixel derivative, in both phases of a fit.
+    """
     scene, kw = key.scene, dict(render_kw)
     sizes: set[int] = set()  # the sizes of x compiled so far
 
+    def params_of(full):
+        return {name: full[o:o + math.prod(s)].reshape(s)
+                for name, o, s in zip(layout.names, layout.offsets, layout.shapes)}
+
     def residual(x, idx, base, target, sqrtw):
         full = base.at[idx].set(x)
-        params = {name: full[o:o + math.prod(s)].reshape(s)
-                  for name, o, s in zip(layout.names, layout.offsets, layout.shapes)}
-        image, info = jaxrt.render(scene, params, return_info=True, **kw)
+        image, info = jaxrt.render(scene, params_of(full), return_info=True, **kw)
         r = (sqrtw * (image - target)).ravel()
         return r, (r, info["dropped_weight"])
 
+    def differences(x, idx, base, sqrtw, steps):
+        full = base.at[idx].set(x)
+        cols = []
+        for off, step in zip(edges, steps):
+            eta = full[off]
+            # a step of at most a quarter of eta keeps it positive
+            h = jnp.minimum(step, 0.25 * eta)
+            images = jax.lax.map(lambda s: jaxrt.render(scene, params_of(full.at[off].add(s * h)), **kw),
+                                 jnp.asarray([1.0, -1.0], eta.dtype))
+            cols.append((sqrtw * (images[0] - images[1])).ravel() / (2.0 * h))
+        return jnp.stack(cols, axis=1)
+
     @jax.jit
-    def program(x, idx, base, target, sqrtw):
+    def program(x, idx, base, target, sqrtw, pixel, steps):
         jac, (r, dropped) = jax.jacfwd(residual, has_aux=True)(x, idx, base, target, sqrtw)
-        return r, jac, dropped
+        if edges:
+            D = jax.lax.cond(pixel, lambda: differences(x, idx, base, sqrtw, steps),
+                             lambda: jnp.zeros((r.size, len(edges)), r.dtype))
+        else:
+            D = jnp.zeros((r.size, 0), r.dtype)
+        return r, jac, D, dropped
 
     return program, sizes
 
@@ -223,10 +253,18 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple):
 
 
 class Evaluation:
-    __slots__ = ("x", "r", "J", "dropped")
+    """Residuals ``r`` (n,), Jacobian ``J`` (n, k) in user units, dropped path weight per view.
+    ``pixel``: whether the ``eta`` columns of ``J`` are the pixel derivative (else plain AD)."""
 
-    def __init__(self, x, r, J, dropped):
-        self.x, self.r, self.J, self.dropped = x, r, J, dropped
+    __slots__ = ("x", "r", "J", "dropped", "pixel", "J_ad")
+
+    def __init__(self, x, r, J, dropped, pixel=False, J_ad=None):
+        self.x, self.r, self.J, self.dropped, self.pixel = x, r, J, dropped, pixel
+        self.J_ad = J if J_ad is None else J_ad  # the plain-AD Jacobian (the same program computes both)
+
+    def plain(self) -> "Evaluation":
+        """The same evaluation with the plain-AD Jacobian."""
+        return Evaluation(self.x, self.r, self.J_ad, self.dropped)
 
     @property
     def loss(self) -> float:
@@ -234,24 +272,35 @@ class Evaluation:
 
 
 class Problem:
-    """The residual vector over all views as a function of the components' user-unit values."""
+    """The residual vector over all views as a function of the components' user-unit values.
 
-    _registry: dict[int, "Problem"] = {}
-    _tokens = itertools.count(1)
-    _lock = threading.Lock()
+    ``edge_paths``: the ``eta`` paths whose derivative can be taken as the pixel's
+    (``evaluate(x, pixel=True)``), with the step of :func:`jaxrt._edge.auto_step`.
+    Times every evaluation (``timing``): the first call of each program apart (it compiles).
+    """
 
-    def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict):
+    def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict,
+                 edge_paths: Sequence[str] = ()):
+        from jaxrt import _edge
+
         self.k = len(comps)
         kw = tuple(sorted((a, b) for a, b in render_kw.items() if b is not None))
         dtype = jnp.result_type(float)
         self.dtype = dtype
-        # jax runs host callbacks with the CPU as default device, which is part of the jit cache key:
-        # pinning one device for every evaluation gives one compiled program for direct and callback calls.
         self.device = jax.devices()[0]
+        self.edge_paths = tuple(edge_paths)
+        # the component (column) of each edge path; eta is a scalar: one component
+        self.edge_columns = [next(i for i, c in enumerate(comps) if c.base == p) for p in self.edge_paths]
+        self.steps = {}
         self.views = []
         for scene, t, w in zip(scenes, targets, sqrtws):
             layout, base, idx = view_layout(scene, comps)
-            program, sizes = view_program(_SceneKey(scene), layout, kw)
+            spp = int(render_kw.get("spp") or scene.settings.spp)
+            steps = [_edge.auto_step(scene, spp, p) for p in self.edge_paths]
+            for p, h in zip(self.edge_paths, steps):
+                self.steps[p] = min(self.steps.get(p, math.inf), h)
+            edges = tuple(layout.offsets[layout.names.index(p)] for p in self.edge_paths)
+            program, sizes = view_program(_SceneKey(scene), layout, kw, edges)
             size = padded(self.k, sizes)
             idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
             self.views.append((program, sizes, size, jnp.asarray(idx), jnp.asarray(base, dtype),
@@ -260,21 +309,43 @@ class Problem:
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
         self.shapes = [np.shape(t) for t in targets]
-        self.interrupted = False
-        with Problem._lock:
-            self.token = next(Problem._tokens)
+        self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0}
 
-    def evaluate(self, x) -> Evaluation:
-        """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``."""
+    def evaluate(self, x, pixel: bool = False, steps=None) -> Evaluation:
+        """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``;
+        with ``pixel`` the edge paths' columns are their pixel derivative, with the difference
+        steps ``steps`` (by path; default :attr:`steps`, from the pixel footprint)."""
         x = np.asarray(x, np.float64)
-        rs, js, dropped = [], [], []
+        pixel = bool(pixel and self.edge_paths)
+        steps = dict(self.steps, **(steps or {}))
+        h = np.array([steps[p] for p in self.edge_paths], self.dtype)
+        rs, js, ads, dropped = [], [], [], []
         with jax.default_device(self.device):
             for program, sizes, size, idx, base, t, w in self.views:
                 xp = np.concatenate([x, np.zeros(size - self.k)]).astype(self.dtype)
-                r, jac, d = program(xp, idx, base, t, w)
-                rs.append(np.asarray(r)), js.append(np.asarray(jac)[:, :self.k]), dropped.append(float(d))
+                t0 = time.perf_counter()
+                with jaxrt.CompileCounter() as counter:
+                    r, jac, D, d = program(xp, idx, base, t, w, np.bool_(pixel), h)
+                    r, jac, D = np.asarray(r), np.asarray(jac)[:, :self.k], np.asarray(D)
+                elapsed = time.perf_counter() - t0
+                if counter.programs:  # compiled (or loaded from the persistent cache) in this call
+                    self.timing["first_call_s"] += elapsed
+                    for name, sec in counter.programs:
+                        self.timing["compile"][name] = self.timing["compile"].get(name, 0.0) + sec
+                    self.timing["compile"]["trace+lower"] = (self.timing["compile"].get("trace+lower", 0.0)
+                                                             + counter.trace_s + counter.lower_s)
+                else:
+                    self.timing["render_s"] += elapsed
+                    self.timing["calls"] += 1
+                    self.timing["pixel_calls"] += int(pixel)
+                ads.append(jac)
+                if pixel:
+                    jac = jac.copy()
+                    jac[:, self.edge_columns] = D
+                rs.append(r), js.append(jac), dropped.append(float(d))
                 sizes.add(size)
-        return Evaluation(x, np.concatenate(rs), np.concatenate(js), dropped)
+        J = np.concatenate(js)
+        return Evaluation(x, np.concatenate(rs), J, dropped, pixel, np.concatenate(ads) if pixel else J)
 
     def images(self, ev: Evaluation) -> list[np.ndarray]:
         """Weighted residual images per view (masked pixels 0), from an evaluation."""
@@ -285,63 +356,11 @@ class Problem:
             off += size
         return out
 
-    # -- the solver side: u -> r(x(u)) through a host callback --------------------------------
 
-    def __enter__(self):
-        Problem._registry[self.token] = self
-        return self
-
-    def __exit__(self, *exc):
-        Problem._registry.pop(self.token, None)
-
-    def _host(self, x):
-        """Called from inside the solvers' compiled steps; NaNs after Ctrl-C (the step is then discarded)."""
-        if self.interrupted:
-            return np.full(self.n, np.nan, self.dtype), np.full((self.n, self.k), np.nan, self.dtype)
-        try:
-            ev = self.evaluate(x)
-        except KeyboardInterrupt:
-            self.interrupted = True
-            return np.full(self.n, np.nan, self.dtype), np.full((self.n, self.k), np.nan, self.dtype)
-        return ev.r.astype(self.dtype), ev.J.astype(self.dtype)
-
-
-def _dispatch(token, x):
-    return Problem._registry[int(token)]._host(x)
-
-
-@functools.lru_cache(maxsize=64)
-def solver_residual(n: int, k: int, dtype_name: str):
-    """``fn(u, args) -> (r, None)`` for optimistix, with ``args = (token, kind, lo, hi)``.
-
-    One function object per residual size, so compiled solver steps are shared across fits.
-    """
-    dtype = np.dtype(dtype_name)
-    shapes = (jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
-
-    def call(token, x):
-        return jax.pure_callback(_dispatch, shapes, token, x, vmap_method="sequential")
-
-    @jax.custom_jvp
-    def residual(token, x):
-        return call(token, x)[0]
-
-    @residual.defjvp
-    def _jvp(primals, tangents):
-        token, x = primals
-        _, dx = tangents
-        r, jac = call(token, x)
-        return r, jac @ dx
-
-    def fn(u, args):
-        token, kind, lo, hi = args
-        return residual(token, forward(u, kind, lo, hi)), None
-
-    return fn
-
-
-def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render_options=None) -> np.ndarray:
-    """Render ``scene`` with ``values`` (by parameter path) through the program a fit of those paths uses.
+def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render_options=None,
+           edge_paths: Sequence[str] = ()) -> np.ndarray:
+    """Render ``scene`` with ``values`` (by parameter path) through the program a fit of those paths uses
+    (``edge_paths``: the fit's, see :func:`fitting._fit.edge_paths`).
 
     A target made this way costs no compilation of its own when the same paths are fitted next.
     """
@@ -356,5 +375,5 @@ def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render
     cam = scene.camera
     zero = np.zeros((cam.height, cam.width, 3))
     kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
-    problem = Problem([scene], comps, [zero], [np.ones_like(zero)], kw)
+    problem = Problem([scene], comps, [zero], [np.ones_like(zero)], kw, edge_paths)
     return problem.images(problem.evaluate(x))[0]

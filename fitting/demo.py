@@ -48,7 +48,8 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver
              max_steps: int = 50, callback=None, printer=print):
     import jaxrt
 
-    from ._fit import fit
+    from ._fit import edge_paths, fit
+    from ._params import components
     from ._report import table, write_outputs
     from ._residuals import render
 
@@ -58,7 +59,8 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver
     truth = {p: np.asarray(v).tolist() for p, v in jaxrt.parameters(scene).items() if p in TRUE_PATHS}
     printer(f"fitting demo: {default_scene_path()} at {width}x{height}, spp {spp}; "
             f"recovering {', '.join(TRUE_PATHS)}")
-    target = render(scene, truth)
+    # through the fit's own program (the one with the pixel derivative of glass.eta): no compile of its own
+    target = render(scene, truth, edge_paths=edge_paths([scene], components(list(truth), scene.params), None))
     t1 = time.perf_counter()
     printer(f"target rendered (with compilation) in {t1 - t0:.1f} s")
     result = fit(scene, target, list(TRUE_PATHS), solver=solver, init=START, max_steps=max_steps, callback=callback)

@@ -4,6 +4,9 @@ Data flows one way: scene file -> :class:`Scene` (static structure + parameters)
 rays -> intersect -> shade -> recurse -> image.
 """
 
+from ._cache import CompileCounter as CompileCounter
+from ._cache import cache_dir as cache_dir
+from ._cache import enable_cache as enable_cache
 from ._errors import SceneError as SceneError
 from ._render import parameters as parameters
 from ._render import render as render
@@ -15,4 +18,5 @@ from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image"]
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image",
+           "enable_cache", "cache_dir", "CompileCounter"]

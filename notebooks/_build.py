@@ -21,6 +21,8 @@ import matplotlib.pyplot as plt
 import jax, jax.numpy as jnp
 import jaxrt
 
+jaxrt.enable_cache()  # compiled programs persist on disk: a second run compiles nothing (jaxrt.cache_dir())
+
 # CI runs the notebooks small: JAXRT_NOTEBOOK_WIDTH=64. Interactive default: 160.
 W = int(os.environ.get("JAXRT_NOTEBOOK_WIDTH", 160)); H = W * 3 // 4
 
