@@ -489,6 +489,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     u0 = _params.to_unconstrained(comps, x0).astype(dtype)
     run = _Run(problem, comps, callback, t0)
     run.record(u0, ev0.loss, float(np.linalg.norm(_grad(comps, u0, ev0))))
+    run.hist["values"][0] = _params.by_path(comps, x0)  # exactly the start (not through u and back)
     try:
         if solver == "adam":
             result = _solve_adam(run, learning_rate, u0, ev0, int(max_steps), rtol, atol)

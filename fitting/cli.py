@@ -113,6 +113,8 @@ def _parser() -> argparse.ArgumentParser:
                         "material's eta, so edges seen through glass move; ad: plain AD of the point samples")
     f.add_argument("--x32", action="store_true", help="compute in float32 (default float64)")
     f.add_argument("-q", "--quiet", action="store_true", help="no per-iteration lines")
+    f.add_argument("--profile", action="store_true",
+                   help="print where the time went (load, compile per program, steps); always in RESULT.json's timing")
     f.add_argument("-o", "--output", required=True, metavar="RESULT.json", help="result file (.json)")
     d = sub.add_parser("demo", help="render the bundled scene and recover its plastic and glass",
                        description="Render jaxrt's bundled scene with known materials, then recover plastic.rho, "
@@ -142,7 +144,23 @@ def print_iteration(it) -> None:
           f"{it.elapsed:8.2f} s", flush=True)
 
 
+def print_profile(timing: dict) -> None:
+    """``--profile``: RESULT.json's ``timing`` as a few lines."""
+    proc = timing.get("process", {})
+    print(f"profile: load {timing.get('load_s', 0):.2f} s, first calls (compile or cache load) "
+          f"{timing.get('first_call_s', 0):.2f} s, {timing.get('steps', 0)} steps: render+Jacobian "
+          f"{timing.get('render_s', 0):.2f} s ({timing.get('per_step_render_s', 0):.3f} s a call, "
+          f"{timing.get('pixel_calls', 0)} with the pixel derivative), solver {timing.get('solver_s', 0):.2f} s")
+    print(f"profile: XLA compiles {proc.get('xla_compiles', 0)}, persistent-cache hits {proc.get('cache_hits', 0)}, "
+          f"trace {proc.get('trace_s', 0):.2f} s, lower {proc.get('lower_s', 0):.2f} s, "
+          f"compile or load {proc.get('compile_s', 0):.2f} s")
+    for name, sec in sorted(timing.get("compile", {}).items(), key=lambda kv: -kv[1]):
+        print(f"profile:   {name}: {sec:.2f} s")
+
+
 def fit_command(args) -> int:
+    import jax
+
     import jaxrt
 
     from ._fit import fit
@@ -163,7 +181,9 @@ def fit_command(args) -> int:
         init = {k: _number_or_list(k, v, "init") for k, v in _assignments(args.init, "init").items()}
         bounds = {k: _bound(k, v) for k, v in _assignments(args.bounds, "bounds").items()}
         paths = [default_scene_path() if s == "default" else s for s in args.scene]
+        t_load = time.perf_counter()
         scenes = [jaxrt.load_scene(p) for p in paths]
+        load_s = time.perf_counter() - t_load
     except (UsageError, jaxrt.SceneError) as e:
         return _fail(str(e))
     try:
@@ -174,6 +194,12 @@ def fit_command(args) -> int:
                      learning_rate=args.learning_rate, edge_grad=args.edge_grad)
     except FitError as e:
         return _fail(str(e))
+    result.timing["load_s"] = load_s
+    counter = getattr(args, "counter", None)  # main's
+    result.timing["process"] = counter.as_dict() if counter is not None else {}  # everything this process compiled or loaded so far
+    result.timing["cache_dir"] = jax.config.jax_compilation_cache_dir or None
+    if args.profile:
+        print_profile(result.timing)
     print(table(result))
     print(f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps, loss {result.loss:.6e}, "
           f"{result.wall_time_s:.2f} s")
@@ -212,10 +238,13 @@ def main(argv=None) -> int:
     x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", not getattr(args, "x32", False))
     t0 = time.perf_counter()
+    from jaxrt import CompileCounter
+
     try:
-        if args.command == "fit":
-            return fit_command(args)
-        return demo_command(args)
+        with CompileCounter() as args.counter:
+            if args.command == "fit":
+                return fit_command(args)
+            return demo_command(args)
     except KeyboardInterrupt:
         return _fail(f"interrupted after {time.perf_counter() - t0:.1f} s, before any result", 130)
     except ValueError as e:  # remaining bad input (e.g. a bad --spp for the scene's sampler)

@@ -7,9 +7,11 @@ mirroring floor) is rendered at a reduced size, then ``plastic.rho``, ``plastic.
 About ``glass.eta``: through the glass one sees the floor's shadow edges and the horizon, and
 these edges move with ``eta``. The renderer's derivatives are those of point samples, which
 miss edge motion, so with one sample per pixel (``--spp 1``: the pixel is the point sample) the
-fit of ``eta`` stops a little short of the truth (9.6e-5 relative, in 13 s). At the default spp 4
-the fit differentiates ``eta`` as the antialiased pixel, then polishes with plain AD
-(``fit(..., edge_grad="auto")``), and recovers every parameter to about 1e-13 (84 s on 2 cores).
+fit of ``eta`` stops a little short of the truth (9.6e-5 relative). At the default spp 4 the fit
+differentiates ``eta`` as the antialiased pixel, then, in the same solve, polishes with plain AD
+(``fit(..., edge_grad="auto")``), and recovers every parameter to about 1e-12 in 17 steps. The
+target is rendered through the fit's own program, so the whole demo compiles one large program
+(kept in the persistent compilation cache: a second run compiles nothing).
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ two CPU cores) whose shape depends only on the scene's structure and the render 
 on the parameter values. JAX's persistent compilation cache keeps the compiled programs on disk,
 so a second run of the same render or fit, in a new process, loads them instead of compiling.
 
-The command-line tools (``jaxrt render``, ``jaxrt bench``, ``fitting fit``, ``fitting demo``)
-and the notebooks turn the cache on by default (:func:`enable_cli_cache`); ``JAXRT_NO_CACHE=1``
+The command-line tools (``jaxrt render``, ``fitting fit``, ``fitting demo``; not ``jaxrt bench``,
+whose table reports compile times) and the notebooks turn the cache on by default (:func:`enable_cli_cache`); ``JAXRT_NO_CACHE=1``
 turns it off. The library leaves the user's JAX configuration alone unless asked:
 :func:`enable_cache` turns it on from Python.
 

@@ -166,7 +166,8 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from ._cache import enable_cli_cache
 
-    enable_cli_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
+    if args.command != "bench":  # the bench measures compile times: a cache hit would read as a compile
+        enable_cli_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
     if args.command == "render":
         return render_command(args)
     if args.command == "bench":

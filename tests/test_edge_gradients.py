@@ -254,7 +254,26 @@ def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
     res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4)
     assert res.edge_grad == ["glass.eta"] and res.success, res.result
     assert abs(res.recovered["glass.eta"] - ETA_TRUE) < 1e-8, res.recovered
+    assert res.steps <= 30, res.steps  # one solve: no crawl, no restart (74 steps from 1.1 before)
     assert res.steps == len(res.loss_history) - 1 and res.loss == min(res.loss_history)
+
+
+@pytest.mark.parametrize("sampler", ["grid", "random"])
+def test_every_start_lands_with_the_other_samplers(sampler):
+    """The same five starts with the ``grid`` and ``random`` samplers (other sample positions, so
+    other crossings and other false stationary points of the point-sampled loss): every start
+    lands on the truth, in one solve of at most 40 steps, the pixel derivative used first."""
+    import fitting
+
+    doc = checker_doc()
+    doc["render"]["sampler"] = sampler
+    scene = jaxrt.scene_from_dict(doc)
+    target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
+    for start in (1.1, 1.3, 1.6, 2.0, 2.5):
+        res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4)
+        assert res.success and res.edge_grad == ["glass.eta"], (start, res.result)
+        assert abs(res.recovered["glass.eta"] - ETA_TRUE) < 1e-6 * ETA_TRUE, (start, res.recovered)
+        assert res.steps <= 40 and res.timing["pixel_steps"] >= 1, (start, res.steps)
 
 
 def test_fitting_fit_with_plain_ad_stops_at_false_stationary_points(scene):

@@ -215,3 +215,41 @@ def test_ctrl_c_writes_the_best_result_so_far(files, tmp_path, capsys, monkeypat
     assert data["result"] == "interrupted" and data["iterations"] == 2
     assert data["loss_history"][-1] < data["loss_history"][0]
     assert "interrupted after 2 steps" in stderr
+
+
+def test_a_second_fit_in_a_fresh_process_compiles_nothing(files, tmp_path):
+    """The persistent compilation cache (on by default in the CLIs): a second ``fitting fit`` of
+    the same problem, in a new process, loads every program and compiles none (JAX's own
+    compile and cache-hit events, counted in RESULT.json's ``timing.process``); with
+    ``JAXRT_NO_CACHE=1`` it compiles again and writes nothing."""
+    import subprocess
+    import sys
+
+    scene, target, _ = files["lit"]
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache))
+    env.pop("JAXRT_NO_CACHE", None)
+
+    def once(name, **extra):
+        out = tmp_path / f"{name}.json"
+        r = subprocess.run([sys.executable, "-m", "fitting.cli", "fit", scene, "--target", target, "--params", PARAMS,
+                            "--init", INIT, "-q", "--profile", "-o", str(out)], env=dict(env, **extra),
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert "profile: XLA compiles" in r.stdout
+        data = json.loads(out.read_text())
+        return data["timing"], data["recovered"]
+
+    first, rec1 = once("first")
+    assert first["process"]["xla_compiles"] > 0 and first["process"]["cache_writes"] > 0
+    assert first["cache_dir"] == str(cache) and os.listdir(cache)
+    second, rec2 = once("second")
+    assert second["process"]["xla_compiles"] == 0, second
+    assert second["process"]["cache_hits"] >= first["process"]["cache_writes"] > 0
+    assert rec2 == rec1
+    entries = sorted(os.listdir(cache))
+    third, _ = once("third", JAXRT_NO_CACHE="1", JAX_COMPILATION_CACHE_DIR="")
+    assert third["process"]["xla_compiles"] > 0 and third["process"]["cache_hits"] == 0
+    assert sorted(os.listdir(cache)) == entries
+    for t in (first, second):
+        assert t["steps"] > 0 and t["render_s"] > 0 and t["solver_s"] > 0 and t["load_s"] >= 0
