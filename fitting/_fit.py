@@ -203,9 +203,18 @@ class _Run:
         self.solver_s = 0.0
         self.hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
         self.best_u, self.best_loss, self.last_u = None, math.inf, None
+        self.last = None  # (u, evaluation) of the last evaluation
 
     def evaluate(self, u, pixel=None):
-        return self.problem.evaluate(_params.to_user(self.comps, u), self.pixel if pixel is None else pixel)
+        ev = self.problem.evaluate(_params.to_user(self.comps, u), self.pixel if pixel is None else pixel)
+        self.last = (np.asarray(u, np.float64), ev)
+        return ev
+
+    def plain_at(self, u):
+        """The last evaluation with its plain-AD Jacobian if it was at ``u``, else None."""
+        if self.last is not None and np.array_equal(self.last[0], np.asarray(u, np.float64)):
+            return self.last[1].plain()
+        return None
 
     def record(self, u, loss, gnorm):
         u = np.asarray(u, np.float64)
@@ -254,7 +263,7 @@ class _Run:
             return True
         return False
 
-    def land(self, u, ev, rtol):
+    def land(self, u, loss, rtol):
         """A landing check at a stationary point of plain AD: the Gauss-Newton step of the pixel
         derivative, and the loss along it at 1, 2, 4, ... times its length up to twice the
         difference step. Returns a point of lower loss (the solve goes on from there) or None.
@@ -275,7 +284,7 @@ class _Run:
         d_eta = np.abs(delta[cols])
         if np.all(d_eta <= 0.1 * rtol * np.abs(x[cols])):
             return None
-        best = (ev.loss, None)
+        best = (loss, None)
         t = 1.0
         while np.all(t * d_eta <= 2.0 * np.array([p.steps[q] for q in p.edge_paths])) or t == 1.0:
             xt = np.array([c.constraint.inside(v) for c, v in zip(self.comps, x + t * delta)])
@@ -350,7 +359,7 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
                 continue  # the pixel derivative's optimum: plain AD polishes from here
             if run.problem.edge_paths and landings < LANDING_CHECKS and steps < max_steps:
                 landings += 1
-                jump = run.land(np.asarray(y), run.evaluate(np.asarray(y)), rtol)
+                jump = run.land(np.asarray(y), run.hist["loss"][-1], rtol)
                 if jump is not None:
                     u_j, ev_j = jump
                     u_j = jnp.asarray(u_j, y.dtype)
@@ -502,7 +511,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
         warnings.append(f"interrupted after {len(hist['loss']) - 1} steps; reporting the best iterate so far")
     x_hat = _params.to_user(comps, run.best_u)
     try:
-        ev = problem.evaluate(x_hat)
+        ev = run.plain_at(run.best_u) or problem.evaluate(x_hat)
         unc = uncertainty(ev, comps, problem.n_used, noise_sigma, tgts, sqrtws)
     except KeyboardInterrupt:
         ev, unc = None, Uncertainty.unknown(len(comps))

@@ -1,8 +1,9 @@
 """Residuals ``sqrt(w) (render - target)`` per pixel and channel, and their forward-mode Jacobian.
 
 The *view program* (one per scene content, varied parameter set and render options) is
-``x -> (r, J, D, dropped)``: the residual, ``J = jacfwd(r)`` in user units, and, when asked at
-run time, the pixel derivative ``D`` of the refracting ``eta`` paths (:func:`view_program`).
+``x -> (r, J, D, dropped)``: the residual, its forward-mode Jacobian in user units (one tangent
+per fitted parameter, a colour's channels split by image channel), and, when asked at run time,
+the pixel derivative ``D`` of the refracting ``eta`` paths (:func:`view_program`).
 It is the expensive program (the whole renderer and its JVP); it is cached by the scene's
 content, so fits with other start values, other solvers or other parameters of the same scene
 reuse it, and JAX's persistent cache (:func:`jaxrt.enable_cache`) keeps it between processes.
@@ -25,7 +26,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -192,6 +193,14 @@ def view_layout(scene: jaxrt.Scene, comps: Sequence[Component]) -> tuple[ViewLay
     return lay, np.concatenate(base), idx
 
 
+def groups(comps: Sequence[Component]) -> tuple[np.ndarray, list[Optional[int]]]:
+    """The tangent group of each component (one per parameter path) and its channel (``None``:
+    a scalar, every image channel)."""
+    order: dict[str, int] = {}
+    group = np.array([order.setdefault(c.base, len(order)) for c in comps], np.int64)
+    return group, [c.channel for c in comps]
+
+
 def padded(k: int, compiled=()) -> int:
     """The program size for ``k`` unknowns: a compiled size in ``[k, max(8, 2k)]``, else k rounded up to 4."""
     fits = [size for size in compiled if k <= size <= max(8, 2 * k)]
@@ -200,9 +209,17 @@ def padded(k: int, compiled=()) -> int:
 
 @functools.lru_cache(maxsize=32)
 def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tuple = ()):
-    """``(x, idx, base, target, sqrtw, pixel) -> (r, J, D, dropped)`` for one view, jit-compiled (cached).
+    """``(x, idx, base, target, sqrtw, G, pixel, steps) -> (r, T, D, dropped)`` for one view, jit-compiled
+    (cached).
 
-    ``J = jacfwd(r)`` (plain AD: the derivative of the point samples). ``edges`` lists the
+    ``T[j] = (dr/dx) G[j]``: the plain-AD derivative (of the point samples) along each row of
+    ``G``, one forward-mode tangent each. :class:`Problem` gives one row per fitted *parameter*
+    (the three channels of a colour together) and splits the result into the Jacobian's
+    columns by image channel: channel ``c`` of a colour (``rho``, ``rho_s``, ``rho_r``, ``rho_t``,
+    light power or irradiance, ``ambient``, ``background``) reaches only channel ``c`` of the
+    image, the shading being per channel and every branch choice carrying no derivative. A colour
+    costs one tangent instead of three (the bundled scene's four parameters: 4 tangents, not 8;
+    0.51 s against 0.74 s a Jacobian at 160x120, spp 4). ``edges`` lists the
     offsets of the ``eta`` entries whose *pixel* derivative ``D`` (one column each) is the
     central difference of the antialiased residual with common samples,
     ``(r(eta + h) - r(eta - h)) / 2h`` (see :mod:`jaxrt._edge`; ``h`` from ``steps``, one per
@@ -212,7 +229,7 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tu
     the pixel derivative, in both phases of a fit.
     """
     scene, kw = key.scene, dict(render_kw)
-    sizes: set[int] = set()  # the sizes of x compiled so far
+    sizes: set[tuple[int, int]] = set()  # the sizes of (x, G) compiled so far
 
     def params_of(full):
         return {name: full[o:o + math.prod(s)].reshape(s)
@@ -237,8 +254,12 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tu
         return jnp.stack(cols, axis=1)
 
     @jax.jit
-    def program(x, idx, base, target, sqrtw, pixel, steps):
-        jac, (r, dropped) = jax.jacfwd(residual, has_aux=True)(x, idx, base, target, sqrtw)
+    def program(x, idx, base, target, sqrtw, G, pixel, steps):
+        def along(t):
+            return jax.jvp(lambda x: residual(x, idx, base, target, sqrtw), (x,), (t,), has_aux=True)
+
+        # the primal does not depend on the tangent: computed once, as in jax.jacfwd
+        r, jac, (_, dropped) = jax.vmap(along, out_axes=(None, 0, None))(G)
         if edges:
             D = jax.lax.cond(pixel, lambda: differences(x, idx, base, sqrtw, steps),
                              lambda: jnp.zeros((r.size, len(edges)), r.dtype))
@@ -284,6 +305,8 @@ class Problem:
         from jaxrt import _edge
 
         self.k = len(comps)
+        self.group, self.channel = groups(comps)
+        g = int(self.group.max()) + 1 if self.k else 0
         kw = tuple(sorted((a, b) for a, b in render_kw.items() if b is not None))
         dtype = jnp.result_type(float)
         self.dtype = dtype
@@ -301,10 +324,13 @@ class Problem:
                 self.steps[p] = min(self.steps.get(p, math.inf), h)
             edges = tuple(layout.offsets[layout.names.index(p)] for p in self.edge_paths)
             program, sizes = view_program(_SceneKey(scene), layout, kw, edges)
-            size = padded(self.k, sizes)
+            size = padded(self.k, {a for a, _ in sizes})
+            gsize = padded(g, {b for a, b in sizes if a == size})
             idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
-            self.views.append((program, sizes, size, jnp.asarray(idx), jnp.asarray(base, dtype),
-                               jnp.asarray(t, dtype), jnp.asarray(w, dtype)))
+            G = np.zeros((gsize, size))
+            G[self.group, np.arange(self.k)] = 1.0
+            self.views.append((program, sizes, (size, gsize), jnp.asarray(idx), jnp.asarray(base, dtype),
+                               jnp.asarray(t, dtype), jnp.asarray(w, dtype), jnp.asarray(G, dtype)))
         self.sqrtw = np.concatenate([np.asarray(w).ravel() for w in sqrtws])
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
@@ -321,12 +347,13 @@ class Problem:
         h = np.array([steps[p] for p in self.edge_paths], self.dtype)
         rs, js, ads, dropped = [], [], [], []
         with jax.default_device(self.device):
-            for program, sizes, size, idx, base, t, w in self.views:
-                xp = np.concatenate([x, np.zeros(size - self.k)]).astype(self.dtype)
+            for program, sizes, size, idx, base, t, w, G in self.views:
+                xp = np.concatenate([x, np.zeros(size[0] - self.k)]).astype(self.dtype)
                 t0 = time.perf_counter()
                 with jaxrt.CompileCounter() as counter:
-                    r, jac, D, d = program(xp, idx, base, t, w, np.bool_(pixel), h)
-                    r, jac, D = np.asarray(r), np.asarray(jac)[:, :self.k], np.asarray(D)
+                    r, T, D, d = program(xp, idx, base, t, w, G, np.bool_(pixel), h)
+                    r, T, D = np.asarray(r), np.asarray(T), np.asarray(D)
+                jac = self._columns(T)
                 elapsed = time.perf_counter() - t0
                 if counter.programs:  # compiled (or loaded from the persistent cache) in this call
                     self.timing["first_call_s"] += elapsed
@@ -346,6 +373,17 @@ class Problem:
                 sizes.add(size)
         J = np.concatenate(js)
         return Evaluation(x, np.concatenate(rs), J, dropped, pixel, np.concatenate(ads) if pixel else J)
+
+    def _columns(self, T: np.ndarray) -> np.ndarray:
+        """The Jacobian (n, k) from the tangents per group (g, n): a colour channel's column is its
+        group's tangent in that image channel (zero in the others)."""
+        n = T.shape[1]
+        jac = T[self.group].T.copy()  # (n, k)
+        chan = np.arange(n) % 3  # residuals are (H, W, 3) raveled
+        for i, c in enumerate(self.channel):
+            if c is not None:
+                jac[chan != c, i] = 0.0
+        return jac
 
     def images(self, ev: Evaluation) -> list[np.ndarray]:
         """Weighted residual images per view (masked pixels 0), from an evaluation."""

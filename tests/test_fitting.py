@@ -145,6 +145,37 @@ def test_eta_derivative_is_exact_in_the_glass_scene(glass):
     np.testing.assert_allclose(ev.J[:, 0], fd.ravel(), atol=1e-7)
 
 
+def test_jacobian_by_parameter_equals_jacfwd(glass):
+    """The fit's Jacobian takes one tangent per parameter and splits a colour's columns by image
+    channel: equal to ``jax.jacfwd`` of the render in every channel of every colour (surface
+    colours, a light's power, the ambient term, the glass's mirror and transmission weights)
+    and in the scalars, with single channels fitted beside whole colours."""
+    import jax
+
+    from fitting._residuals import Problem
+
+    scene, _ = glass
+    paths = ["plastic.rho", "plastic.p", "glass.eta", "glass.rho_t", "lights[0].power", "ambient[1]",
+             "glass.rho_r[2]"]
+    comps = _params.components(paths, scene.params)
+    x0, _ = _params.initial_values(comps, scene.params, None)
+    zero = np.zeros((scene.camera.height, scene.camera.width, 3))
+    ev = Problem([scene], comps, [zero], [np.ones_like(zero)], {}).evaluate(x0)
+
+    def image(x):
+        vals = {}
+        for c, v in zip(comps, x):
+            base = jnp.asarray(scene.params[c.base], jnp.float64)
+            vals[c.base] = vals.get(c.base, base)
+            vals[c.base] = v if c.channel is None else vals[c.base].at[c.channel].set(v)
+        return jaxrt.render(scene, vals).ravel()
+
+    ref = jax.jacfwd(image)(jnp.asarray(x0))
+    assert ev.J.shape == ref.shape == (zero.size, len(comps))
+    np.testing.assert_allclose(ev.J, np.asarray(ref), rtol=1e-10, atol=1e-12)
+    assert np.all(np.abs(ev.J).max(axis=0) > 0)  # every column is seen
+
+
 @pytest.mark.parametrize("path", ALL)
 def test_lm_recovers_one_parameter(glass, path):
     scene, target = glass
