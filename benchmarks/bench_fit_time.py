@@ -50,15 +50,17 @@ def fit_case(name, scene, target, params, init, env, truth):
     wall, _ = run(argv, env)
     data = json.load(open(out))
     err = max(abs(data["recovered"][k] - v) / abs(v) for k, v in truth.items()) if truth else float("nan")
-    proc = data["timing"]["process"]
-    return dict(case=name, wall=wall, steps=data["iterations"], compiles=proc["xla_compiles"],
-                hits=proc["cache_hits"], err=err, first_call=data["timing"]["first_call_s"])
+    proc = data.get("timing", {}).get("process", {})  # absent in revisions before the timing
+    return dict(case=name, wall=wall, steps=data["iterations"], compiles=proc.get("xla_compiles", ""),
+                hits=proc.get("cache_hits", ""), err=err)
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", default="demo,eta,four")
     ap.add_argument("--out")
+    ap.add_argument("--once", action="store_true",
+                    help="cold runs only (for a revision without the compilation cache: PYTHONPATH=its checkout)")
     args = ap.parse_args()
     cases = args.cases.split(",")
     rows = []
@@ -71,12 +73,12 @@ def main():
     if "demo" in cases:
         cache = os.path.join(work, "cache-demo")
         e = dict(env, JAX_COMPILATION_CACHE_DIR=cache)
-        for label in ("cold", "warm"):
+        for label in ("cold",) if args.once else ("cold", "warm"):
             wall, out = run([sys.executable, "-m", "fitting.cli", "demo", "-q"], e)
             steps = next((ln.split("after ")[1].split(" steps")[0] for ln in out.splitlines() if " steps; fit " in ln), "?")
             err = next((ln for ln in out.splitlines() if ln.startswith("relative error")), "")
             rows.append(dict(case=f"fitting demo ({label})", wall=wall, steps=steps, compiles="", hits="",
-                             err=max(float(t.split()[-1]) for t in err.split(":")[1].split(",")), first_call=""))
+                             err=max(float(t.split()[-1]) for t in err.split(":")[1].split(","))))
     if "eta" in cases:
         import jax
         jax.config.update("jax_enable_x64", True)
@@ -86,7 +88,7 @@ def main():
         img = np.asarray(jaxrt.render(jaxrt.load_scene(scene_path)))
         jaxrt.save_image(target, img)
         e = dict(env, JAX_COMPILATION_CACHE_DIR=os.path.join(work, "cache-eta"))
-        for rnd in ("cold", "warm"):
+        for rnd in ("cold",) if args.once else ("cold", "warm"):
             for start in (1.1, 1.3, 1.6, 2.0, 2.5):
                 label = "cold" if (rnd == "cold" and start == 1.1) else "warm"
                 row = fit_case(f"eta-{rnd}-{start}", scene_path, target, "glass.eta", f"glass.eta={start}", e,
@@ -104,7 +106,7 @@ def main():
         target = os.path.join(work, "four.exr")
         jaxrt.save_image(target, np.asarray(jaxrt.render(scene)))
         e = dict(env, JAX_COMPILATION_CACHE_DIR=os.path.join(work, "cache-four"))
-        for label in ("cold", "warm"):
+        for label in ("cold",) if args.once else ("cold", "warm"):
             row = fit_case(f"four-{label}", scene_path, target, "plastic.p,glass.eta,plastic.rho_s",
                            "plastic.p=25,glass.eta=1.3,plastic.rho_s=0.3", e, {"plastic.p": 40.0, "glass.eta": 1.5})
             row["case"] = f"bundled scene 160x120: p, eta, rho_s ({label})"

@@ -22,6 +22,10 @@ CACHE_ENV = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3", "JAX_PERSISTEN
 
 
 def pytest_configure(config):
+    if os.environ.get("JAXRT_TEST_CACHE") == "0":
+        # nor the CLIs' own cache (which tests call in-process and in subprocesses): nothing is
+        # written under the user's ~/.cache by a test run
+        os.environ["JAXRT_NO_CACHE"] = "1"
     if hasattr(config, "workerinput") or os.environ.get("JAXRT_TEST_CACHE") == "0" \
             or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
