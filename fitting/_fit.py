@@ -200,6 +200,7 @@ class _Run:
         self.pixel = bool(problem.edge_paths)  # start with the pixel derivative where there is one
         self.switched_at = None
         self.crawl, self.last_d = 0, None  # accepted crawling steps in a row, the last eta step (maybe_switch)
+        self.rejected = False  # whether the last step was rejected
         self.solver_s = 0.0
         self.hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
         self.best_u, self.best_loss, self.last_u = None, math.inf, None
@@ -229,7 +230,19 @@ class _Run:
         if self.callback is not None and len(self.hist["loss"]) > 1:
             self.callback(Iteration(len(self.hist["loss"]) - 1, loss, gnorm, step_size, elapsed, values))
 
-    def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged) -> bool:
+    def _near(self, ev) -> bool:
+        """Whether the pixel derivative's Gauss-Newton step from ``ev`` (a pixel evaluation) moves
+        every edge eta by less than its difference step: the optimum is within what the
+        difference resolves, where plain AD is the better derivative. Far away, plain AD is
+        blind to the edges' motion and stops wherever a piece of the sampled loss is flat."""
+        J = ev.J
+        scale = np.linalg.norm(J, axis=0)
+        scale[scale == 0] = 1.0
+        delta = np.linalg.lstsq(J / scale, -ev.r, rcond=None)[0] / scale
+        return all(abs(delta[c]) < self.problem.steps[p] for c, p in zip(self.problem.edge_columns,
+                                                                          self.problem.edge_paths))
+
+    def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged, ev=None) -> bool:
         """Hand over from the pixel derivative to plain AD (for good) where the former has done its
         part; True when it does. The pixel derivative leads into the right basin from far starts,
         but near the optimum it is steeper than the slope of the sampled loss and the steps crawl
@@ -239,14 +252,23 @@ class _Run:
         than the difference resolves) and less than, in the direction of, its last step (linear
         convergence; a rejected step in between means the trust region, not the optimum, keeps
         the steps small), or the pixel phase converging at ``POLISH_RTOL`` (the
-        difference resolves eta to about its step), or the solver converging."""
+        difference resolves eta to about its step), or the solver converging. Neither of the
+        first two counts a step right after a rejected one (the trust region made it small), nor
+        where the pixel derivative's own Gauss-Newton step would still move eta by more than its
+        difference step (:meth:`_near`: from 1.1 on a 160x120 checker, a hand-over 0.75 away
+        from the optimum stopped there)."""
         if not self.pixel:
             return False
         accepted = bool(np.any(x_new != x_old))
+        after_rejection, self.rejected = self.rejected, not accepted
         if not accepted:
             self.crawl, self.last_d = 0, None
             if not converged:
                 return False
+        if after_rejection and not converged:
+            # the trust region, not the optimum, made this step small
+            self.last_d = np.asarray([x_new[c] - x_old[c] for c in self.problem.edge_columns])
+            return False
         cols = self.problem.edge_columns
         d = np.asarray([x_new[c] - x_old[c] for c in cols])
         small = all(abs(di) < self.problem.steps[p] for di, p in zip(d, self.problem.edge_paths))
@@ -257,13 +279,14 @@ class _Run:
             self.last_d = d
         loose = accepted and np.all(np.abs(x_new - x_old) <= POLISH_ATOL + POLISH_RTOL * np.abs(x_new)) \
             and abs(loss_old - loss_new) <= POLISH_ATOL + POLISH_RTOL * abs(loss_new)
-        if converged or loose or self.crawl >= CRAWL:
+        near = ev is None or not ev.pixel or self._near(ev)
+        if (converged or loose or self.crawl >= CRAWL) and near:
             self.pixel = False
             self.switched_at = len(self.hist["loss"]) - 1
             return True
         return False
 
-    def land(self, u, loss, rtol):
+    def land(self, u, loss, rtol, evp=None):
         """A landing check at a stationary point of plain AD: the Gauss-Newton step of the pixel
         derivative, and the loss along it at 1, 2, 4, ... times its length up to twice the
         difference step. Returns a point of lower loss (the solve goes on from there) or None.
@@ -274,7 +297,7 @@ class _Run:
         pixel derivative sees across the crossings; at the true optimum its step is ~0 or leads
         nowhere lower."""
         p = self.problem
-        evp = self.evaluate(u, pixel=True)
+        evp = evp if evp is not None else self.evaluate(u, pixel=True)
         J = evp.J
         scale = np.linalg.norm(J, axis=0)
         scale[scale == 0] = 1.0
@@ -285,16 +308,17 @@ class _Run:
         if np.all(d_eta <= 0.1 * rtol * np.abs(x[cols])):
             return None
         best = (loss, None)
-        t = 1.0
-        while np.all(t * d_eta <= 2.0 * np.array([p.steps[q] for q in p.edge_paths])) or t == 1.0:
+        h = np.array([p.steps[q] for q in p.edge_paths])
+        if np.all(d_eta <= 2.0 * h):  # near: 1, 2, 4, ... times the step, up to twice the difference step
+            ts = [2.0 ** i for i in range(13) if i == 0 or np.all(2.0 ** i * d_eta <= 2.0 * h)]
+        else:  # a step longer than the difference resolves: the step and its halves
+            ts = [1.0, 0.5, 0.25, 0.125]
+        for t in ts:
             xt = np.array([c.constraint.inside(v) for c, v in zip(self.comps, x + t * delta)])
             ut = _params.to_unconstrained(self.comps, xt)
-            evt = self.evaluate(ut, pixel=False)
+            evt = self.evaluate(ut, pixel=self.pixel)
             if evt.loss < best[0]:
                 best = (evt.loss, (ut, evt))
-            t *= 2.0
-            if t > 2.0 ** 12:
-                break
         return best[1]
 
     def timing(self, stepper_s: float) -> dict:
@@ -343,7 +367,8 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
         if not bool(result == optx.RESULTS.successful):
             return _result_text(result)
         was_pixel = run.pixel
-        switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate))
+        at_new = np.array_equal(np.asarray(u_eval), np.asarray(new_y))
+        switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate), ev if at_new else None)
         y = new_y
         if switched:
             # a fresh trust region for the new derivative: the pixel phase's grew on steps that the
@@ -354,6 +379,21 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
             dynamic, static = start(y, ev)
             fresh = True
             continue
+        if bool(terminate) and was_pixel and run.pixel:
+            # the pixel derivative's solve stopped where its own step is still long (a trust region
+            # shrunk by rejected steps, not an optimum): look along that step for a lower loss
+            jump = run.land(np.asarray(y), run.hist["loss"][-1], rtol, ev) if landings < 3 * LANDING_CHECKS else None
+            landings += 1
+            if jump is None:
+                run.pixel, run.switched_at = False, len(run.hist["loss"]) - 1
+            else:
+                u_j, ev_j = jump
+                u_j = jnp.asarray(u_j, y.dtype)
+                run.record(u_j, ev_j.loss, float(np.linalg.norm(_grad(run.comps, u_j, ev_j))))
+                steps += 1
+                y, ev, fresh = u_j, ev_j, True
+                dynamic, static = start(u_j, ev_j)
+                continue
         if bool(terminate):
             if was_pixel:
                 continue  # the pixel derivative's optimum: plain AD polishes from here
