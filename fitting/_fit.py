@@ -230,15 +230,19 @@ class _Run:
         if self.callback is not None and len(self.hist["loss"]) > 1:
             self.callback(Iteration(len(self.hist["loss"]) - 1, loss, gnorm, step_size, elapsed, values))
 
+    @staticmethod
+    def _gauss_newton_step(ev) -> np.ndarray:
+        """The Gauss-Newton step in user units from an evaluation (columns scaled to unit norm)."""
+        scale = np.linalg.norm(ev.J, axis=0)
+        scale[scale == 0] = 1.0
+        return np.linalg.lstsq(ev.J / scale, -ev.r, rcond=None)[0] / scale
+
     def _near(self, ev) -> bool:
         """Whether the pixel derivative's Gauss-Newton step from ``ev`` (a pixel evaluation) moves
         every edge eta by less than its difference step: the optimum is within what the
         difference resolves, where plain AD is the better derivative. Far away, plain AD is
         blind to the edges' motion and stops wherever a piece of the sampled loss is flat."""
-        J = ev.J
-        scale = np.linalg.norm(J, axis=0)
-        scale[scale == 0] = 1.0
-        delta = np.linalg.lstsq(J / scale, -ev.r, rcond=None)[0] / scale
+        delta = self._gauss_newton_step(ev)
         return all(abs(delta[c]) < self.problem.steps[p] for c, p in zip(self.problem.edge_columns,
                                                                           self.problem.edge_paths))
 
@@ -265,12 +269,10 @@ class _Run:
             self.crawl, self.last_d = 0, None
             if not converged:
                 return False
+        d = np.asarray([x_new[c] - x_old[c] for c in self.problem.edge_columns])
         if after_rejection and not converged:
-            # the trust region, not the optimum, made this step small
-            self.last_d = np.asarray([x_new[c] - x_old[c] for c in self.problem.edge_columns])
+            self.last_d = d  # the trust region, not the optimum, made this step small
             return False
-        cols = self.problem.edge_columns
-        d = np.asarray([x_new[c] - x_old[c] for c in cols])
         small = all(abs(di) < self.problem.steps[p] for di, p in zip(d, self.problem.edge_paths))
         # linear convergence: each eta step shorter than the last and in the same direction
         shrinking = self.last_d is not None and bool(np.all(d * self.last_d > 0) and np.all(abs(d) < abs(self.last_d)))
@@ -297,11 +299,7 @@ class _Run:
         pixel derivative sees across the crossings; at the true optimum its step is ~0 or leads
         nowhere lower."""
         p = self.problem
-        evp = evp if evp is not None else self.evaluate(u, pixel=True)
-        J = evp.J
-        scale = np.linalg.norm(J, axis=0)
-        scale[scale == 0] = 1.0
-        delta = np.linalg.lstsq(J / scale, -evp.r, rcond=None)[0] / scale
+        delta = self._gauss_newton_step(evp if evp is not None else self.evaluate(u, pixel=True))
         x = _params.to_user(self.comps, u)
         cols = p.edge_columns
         d_eta = np.abs(delta[cols])
@@ -321,9 +319,9 @@ class _Run:
                 best = (evt.loss, (ut, evt))
         return best[1]
 
-    def timing(self, stepper_s: float) -> dict:
+    def timing(self) -> dict:
         t = dict(self.problem.timing)
-        t["solver_s"] = stepper_s
+        t["solver_s"] = self.solver_s
         t["steps"] = max(0, len(self.hist["loss"]) - 1)
         t["per_step_render_s"] = t["render_s"] / max(1, t["calls"])
         t["pixel_steps"] = self.switched_at if self.switched_at is not None else (
@@ -343,6 +341,13 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
             state = stepper.init(u, pack(u, ev))
             run.solver_s += 0.0 if c.programs else time.perf_counter() - ts
         return eqx.partition(state, eqx.is_array)
+
+    def jump_to(jump):
+        """Go on from a landing check's point: one recorded step, a fresh solver state there."""
+        u_j, ev_j = jump
+        u_j = jnp.asarray(u_j, u0.dtype)
+        run.record(u_j, ev_j.loss, float(np.linalg.norm(_grad(run.comps, u_j, ev_j))))
+        return u_j, ev_j, start(u_j, ev_j)
 
     u0 = jnp.asarray(u0)
     dynamic, static = start(u0, ev0)
@@ -387,12 +392,8 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
             if jump is None:
                 run.pixel, run.switched_at = False, len(run.hist["loss"]) - 1
             else:
-                u_j, ev_j = jump
-                u_j = jnp.asarray(u_j, y.dtype)
-                run.record(u_j, ev_j.loss, float(np.linalg.norm(_grad(run.comps, u_j, ev_j))))
-                steps += 1
-                y, ev, fresh = u_j, ev_j, True
-                dynamic, static = start(u_j, ev_j)
+                y, ev, (dynamic, static) = jump_to(jump)
+                steps, fresh = steps + 1, True
                 continue
         if bool(terminate):
             if was_pixel:
@@ -401,12 +402,8 @@ def _solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, r
                 landings += 1
                 jump = run.land(np.asarray(y), run.hist["loss"][-1], rtol)
                 if jump is not None:
-                    u_j, ev_j = jump
-                    u_j = jnp.asarray(u_j, y.dtype)
-                    run.record(u_j, ev_j.loss, float(np.linalg.norm(_grad(run.comps, u_j, ev_j))))
-                    steps += 1
-                    dynamic, static = start(u_j, ev_j)
-                    y, ev, fresh = u_j, ev_j, True
+                    y, ev, (dynamic, static) = jump_to(jump)
+                    steps, fresh = steps + 1, True
                     continue
             return _result_text(result)
     return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
@@ -564,7 +561,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     if not success and result != "interrupted":
         warnings.append(f"the solver stopped without converging ({result.split(':')[0]}) after "
                         f"{len(hist['loss']) - 1} steps")
-    timing = run.timing(run.solver_s)
+    timing = run.timing()
     timing["setup_s"] = setup_s
     timing["total_s"] = time.perf_counter() - t0
     return FitResult(

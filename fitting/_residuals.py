@@ -335,25 +335,32 @@ class Problem:
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
         self.shapes = [np.shape(t) for t in targets]
+        self.h = np.array([self.steps[p] for p in self.edge_paths], dtype)  # the difference steps
+        # which entries of a column the tangent of its group fills: a colour channel's own image
+        # channel (residuals are (H, W, 3) raveled), every entry for a scalar
+        chan = np.arange(self.n) % 3
+        self.column_mask = np.stack([np.ones(self.n, bool) if c is None else chan == c for c in self.channel],
+                                    axis=1) if self.k else np.zeros((self.n, 0), bool)
         self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0}
 
-    def evaluate(self, x, pixel: bool = False, steps=None) -> Evaluation:
+    def evaluate(self, x, pixel: bool = False) -> Evaluation:
         """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``;
         with ``pixel`` the edge paths' columns are their pixel derivative, with the difference
-        steps ``steps`` (by path; default :attr:`steps`, from the pixel footprint)."""
+        steps :attr:`steps` (from the pixel footprint)."""
         x = np.asarray(x, np.float64)
         pixel = bool(pixel and self.edge_paths)
-        steps = dict(self.steps, **(steps or {}))
-        h = np.array([steps[p] for p in self.edge_paths], self.dtype)
         rs, js, ads, dropped = [], [], [], []
+        row = 0
         with jax.default_device(self.device):
             for program, sizes, size, idx, base, t, w, G in self.views:
                 xp = np.concatenate([x, np.zeros(size[0] - self.k)]).astype(self.dtype)
                 t0 = time.perf_counter()
                 with jaxrt.CompileCounter() as counter:
-                    r, T, D, d = program(xp, idx, base, t, w, G, np.bool_(pixel), h)
+                    r, T, D, d = program(xp, idx, base, t, w, G, np.bool_(pixel), self.h)
                     r, T, D = np.asarray(r), np.asarray(T), np.asarray(D)
-                jac = self._columns(T)
+                # a colour channel's column is its group's tangent in that image channel
+                jac = np.where(self.column_mask[row:row + r.size], T[self.group].T, 0.0)
+                row += r.size
                 elapsed = time.perf_counter() - t0
                 if counter.programs:  # compiled (or loaded from the persistent cache) in this call
                     self.timing["first_call_s"] += elapsed
@@ -373,17 +380,6 @@ class Problem:
                 sizes.add(size)
         J = np.concatenate(js)
         return Evaluation(x, np.concatenate(rs), J, dropped, pixel, np.concatenate(ads) if pixel else J)
-
-    def _columns(self, T: np.ndarray) -> np.ndarray:
-        """The Jacobian (n, k) from the tangents per group (g, n): a colour channel's column is its
-        group's tangent in that image channel (zero in the others)."""
-        n = T.shape[1]
-        jac = T[self.group].T.copy()  # (n, k)
-        chan = np.arange(n) % 3  # residuals are (H, W, 3) raveled
-        for i, c in enumerate(self.channel):
-            if c is not None:
-                jac[chan != c, i] = 0.0
-        return jac
 
     def images(self, ev: Evaluation) -> list[np.ndarray]:
         """Weighted residual images per view (masked pixels 0), from an evaluation."""

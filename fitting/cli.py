@@ -233,7 +233,7 @@ def main(argv=None) -> int:
 
     from jaxrt import _cache
 
-    _cache.enable_cli_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
+    _cache.enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
 
     x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", not getattr(args, "x32", False))

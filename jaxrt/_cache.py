@@ -6,7 +6,7 @@ on the parameter values. JAX's persistent compilation cache keeps the compiled p
 so a second run of the same render or fit, in a new process, loads them instead of compiling.
 
 The command-line tools (``jaxrt render``, ``fitting fit``, ``fitting demo``; not ``jaxrt bench``,
-whose table reports compile times) and the notebooks turn the cache on by default (:func:`enable_cli_cache`); ``JAXRT_NO_CACHE=1``
+whose table reports compile times) and the notebooks turn the cache on by default (:func:`enable_cache`); ``JAXRT_NO_CACHE=1``
 turns it off. The library leaves the user's JAX configuration alone unless asked:
 :func:`enable_cache` turns it on from Python.
 
@@ -24,7 +24,7 @@ from typing import Optional
 
 import jax
 
-__all__ = ["cache_dir", "enable_cache", "enable_cli_cache", "CompileCounter"]
+__all__ = ["cache_dir", "enable_cache", "CompileCounter"]
 
 
 def cache_dir() -> str:
@@ -63,11 +63,6 @@ def enable_cache(path: Optional[str] = None) -> Optional[str]:
 
         cc.reset_cache()  # JAX reads the folder again at the next compile
     return folder
-
-
-def enable_cli_cache() -> Optional[str]:
-    """What the command-line tools call first: :func:`enable_cache` at its default folder."""
-    return enable_cache()
 
 
 class CompileCounter:

@@ -164,10 +164,10 @@ def bench_command(args) -> int:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from ._cache import enable_cli_cache
+    from ._cache import enable_cache
 
     if args.command != "bench":  # the bench measures compile times: a cache hit would read as a compile
-        enable_cli_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
+        enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
     if args.command == "render":
         return render_command(args)
     if args.command == "bench":
