@@ -22,7 +22,7 @@ from ._params import Component, FitError, forward
 from ._report import Uncertainty, uncertainty
 from ._residuals import Problem, as_list, prepare_targets
 
-SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
+SOLVERS = ("auto", "lm", "gauss-newton", "dogleg", "bfgs", "adam", "bracket")
 _TAGS = frozenset()
 
 
@@ -317,6 +317,8 @@ class _Run:
             evt = self.evaluate(ut, pixel=self.pixel)
             if evt.loss < best[0]:
                 best = (evt.loss, (ut, evt))
+            elif best[1] is not None:
+                break  # past the lowest point found along the step
         return best[1]
 
     def timing(self) -> dict:
@@ -435,12 +437,187 @@ def _solve_adam(run: _Run, learning_rate: float, u0, ev0, max_steps: int, rtol: 
     return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
 
 
+CGOLD = 0.5 * (3.0 - math.sqrt(5.0))  # the golden section's fraction, 0.382
+BRACKET_GROW, BRACKET_MAX_STEP = 2.0, 1.0  # bracketing: each step twice the last, at most 1 in u
+
+
+def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
+    """One unknown: bracket the minimum of the loss, shrink the bracket with Brent's method on
+    the loss values, and check the landing with the pixel derivative.
+
+    - **Bracket** (:func:`_bracket`), from the derivative at the start (the pixel derivative for
+      an edge eta): a first step of its Gauss-Newton length downhill (at least 4 difference
+      steps, at most ``BRACKET_MAX_STEP`` in the solver's variable ``u``), then steps of twice
+      the length until the loss rises; a first step that does not lower the loss is tried on
+      the other side too (both higher: the start brackets itself).
+    - **Brent** (:func:`_brent`, Numerical Recipes' ``brent``): golden sections, and
+      interpolating steps accepted only inside the bracket and shorter than half the step before
+      last; the interpolating step is plain AD's Gauss-Newton step from the best point (exact
+      within a piece of the sampled loss between sample crossings: quadratic convergence at a
+      zero-residual optimum), else the parabola through the three best points. It stops when
+      the bracket is narrower than ``0.04 * rtol * |x|`` in user units: the answer is a
+      minimiser of the rendered loss itself, not a zero of a derivative, so neither plain AD's
+      false stationary points nor the pixel derivative's bias near the optimum stop it.
+    - **Landing** (:meth:`_Run.land`, at most ``LANDING_CHECKS`` times, edge etas only): at spp
+      > 1 the loss has small local minima of its own where samples cross edges (1.4e-3 off eta
+      from 2.0 on a 160x120 ``grid`` checker); the pixel derivative sees across them, and a
+      lower loss along its Gauss-Newton step starts a new bracket there.
+
+    Issue 23: from 1.1 on that checker, Levenberg-Marquardt with the pixel derivative ended at
+    2.24, past the optimum 1.5 of a loss monotone in between. Every evaluation counts as a step
+    against ``max_steps``; the history records the evaluations that lower the loss.
+    """
+    c = run.comps[0]
+    budget = {"evals": 0, "max": max_steps}
+    gn = {}  # u -> plain AD's Gauss-Newton step from u (in u)
+
+    def gauss_newton(u, ev):
+        Ju = (ev.J * _dxdu(run.comps, np.array([u])))[:, 0]
+        JJ = float(Ju @ Ju)
+        return (-float(Ju @ ev.r) / JJ if JJ > 0 and math.isfinite(JJ) else math.nan), float(Ju @ ev.r), JJ
+
+    def f(u):
+        uu = np.array([u])
+        ev = run.evaluate(uu, pixel=False)
+        budget["evals"] += 1
+        loss = float(ev.loss) if math.isfinite(ev.loss) else math.inf
+        gn[u] = gauss_newton(u, ev)[0]
+        if loss < run.best_loss:
+            run.record(uu, loss, float(np.linalg.norm(_grad(run.comps, uu, ev))))
+        return loss
+
+    def tol(u):  # Brent's tolerance in u: 0.01 rtol of the user value
+        return 0.01 * rtol * max(abs(float(c.constraint.forward(u))), 1e-12) / max(
+            abs(float(c.constraint.derivative(u))), 1e-300) + 1e-12 * (1.0 + abs(u))
+
+    def diff_step(u):  # the largest difference step of an edge eta, in u
+        d = max(abs(float(c.constraint.derivative(u))), 1e-300)
+        return max([run.problem.steps[p] / d for p in run.problem.edge_paths], default=0.0)
+
+    u, loss, ev = float(np.asarray(u0)[0]), float(ev0.loss), ev0
+    gn[u] = gauss_newton(u, ev0.plain() if getattr(ev0, "pixel", False) else ev0)[0]
+    run.pixel, run.switched_at = False, 0  # the start's derivative gives the direction; values from here
+    t = None  # the first bracketing step: from the derivative at the start, the landing's length after a jump
+    for landing in range(LANDING_CHECKS + 1):
+        _, g, H = gauss_newton(u, ev)
+        if t is None:
+            t_min = max(4.0 * diff_step(u), 100.0 * tol(u))
+            t = min(max(abs(g) / H if H > 0 else t_min, t_min), BRACKET_MAX_STEP)
+        found = _bracket(f, u, loss, -1.0 if g > 0 else 1.0, t, budget)
+        if found is None:
+            return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
+        checks = bool(run.problem.edge_paths) and landing < LANDING_CHECKS
+        a, x, b, fx, kink = _brent(f, *found, tol, gn, budget, stop_at_kink=checks)
+        if x is None:
+            return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
+        if not checks or budget["evals"] >= max_steps:
+            break
+        n0 = run.problem.timing["calls"]
+        jump = run.land(np.array([x]), fx, rtol)
+        budget["evals"] += run.problem.timing["calls"] - n0
+        if jump is None:
+            if kink:  # no lower loss across the kink: shrink the bracket to the tolerance
+                a, x, b, fx, _ = _brent(f, a, x, b, fx, tol, gn, budget)
+                if x is None:
+                    return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
+            break
+        u_j, ev = jump
+        u_j, loss = float(np.asarray(u_j)[0]), float(ev.loss)
+        u, t = u_j, max(abs(u_j - x), 100.0 * tol(u_j))
+        gn[u] = gauss_newton(u, ev)[0]
+        if loss < run.best_loss:
+            run.record(np.array([u]), loss, float(np.linalg.norm(_grad(run.comps, np.array([u]), ev))))
+    return _result_text(optx.RESULTS.successful)
+
+
+def _bracket(f, ua: float, fa: float, s: float, t: float, budget):
+    """``(lo, mid, hi, f(mid))`` with ``f(mid)`` below ``f`` at both ends, searched from ``ua``
+    in the direction ``s`` with a first step ``t`` (see :func:`_solve_bracket`); None when the
+    evaluation budget runs out."""
+    ub = ua + s * t
+    fb = f(ub)
+    if fb >= fa:  # uphill or overshot: look on the other side too
+        uc = ua - s * t
+        fc = f(uc)
+        if fc >= fa:
+            return min(ub, uc), ua, max(ub, uc), fa
+        ub, fb, s = uc, fc, -s
+    while budget["evals"] < budget["max"]:  # (ua, fa) -> (ub, fb) downhill: longer steps until the loss rises
+        t = min(BRACKET_GROW * abs(ub - ua), max(BRACKET_MAX_STEP, abs(ub - ua)))
+        uc = ub + s * t
+        fc = f(uc)
+        if fc > fb:
+            return min(ua, uc), ub, max(ua, uc), fb
+        ua, fa, ub, fb = ub, fb, uc, fc
+    return None
+
+
+def _brent(f, a: float, x: float, b: float, fx: float, tol, gn, budget, stop_at_kink: bool = False):
+    """Brent's minimisation in the bracket ``a < x < b`` (``f(x)`` below both ends): ``(a, x, b,
+    f(x), kink)`` once the bracket is narrower than ``4 tol(x)`` (``kink`` False), or, with
+    ``stop_at_kink``, as soon as it is narrower than a quarter of the Gauss-Newton step from its
+    best point (``kink`` True: a minimum made by samples crossing an edge, not a stationary point
+    of a smooth piece); ``x`` None when the evaluation budget runs out. ``gn[x]``: a Gauss-Newton
+    step from ``x``, tried before the parabola."""
+    w = v = x
+    fw = fv = fx
+    d, e = 0.0, b - a  # e: the step before last (the bracket at first: a Gauss-Newton step may go first)
+    while True:
+        xm = 0.5 * (a + b)
+        tol1 = tol(x)
+        tol2 = 2.0 * tol1
+        if abs(x - xm) <= tol2 - 0.5 * (b - a):
+            return a, x, b, fx, False
+        if stop_at_kink and b - a < 0.25 * abs(gn.get(x, 0.0)):
+            return a, x, b, fx, True
+        if budget["evals"] >= budget["max"]:
+            return a, None, b, None, False
+        golden = True
+        if abs(e) > tol1:  # an interpolating step: Gauss-Newton from x, else a parabola through x, w, v
+            etemp, e = e, d
+            step = gn.get(x, math.nan)
+            if math.isfinite(step) and abs(step) < 0.5 * abs(etemp) and a + tol2 <= x + step <= b - tol2:
+                d, golden = step, False
+            else:
+                r = (x - w) * (fx - fv)
+                q = (x - v) * (fx - fw)
+                p = (x - v) * q - (x - w) * r
+                q = 2.0 * (q - r)
+                if q > 0.0:
+                    p = -p
+                q = abs(q)
+                if abs(p) < abs(0.5 * q * etemp) and q * (a - x) < p < q * (b - x):
+                    d, golden = p / q, False
+                    if (x + d) - a < tol2 or b - (x + d) < tol2:
+                        d = math.copysign(tol1, xm - x)
+        if golden:
+            e = (a - x) if x >= xm else (b - x)
+            d = CGOLD * e
+        u = x + (d if abs(d) >= tol1 else math.copysign(tol1, d))
+        fu = f(u)
+        if fu <= fx:
+            if u >= x:
+                a = x
+            else:
+                b = x
+            v, w, x, fv, fw, fx = w, x, u, fw, fx, fu
+        else:
+            if u < x:
+                a = u
+            else:
+                b = u
+            if fu <= fw or w == x:
+                v, w, fv, fw = w, u, fw, fu
+            elif fu <= fv or v == x or v == w:
+                v, fv = u, fu
+
+
 def _grad(comps, u, ev) -> np.ndarray:
     """The loss gradient in the solver's variables: ``(J dx/du)^T r``."""
     return (ev.J * _dxdu(comps, u)).T @ ev.r
 
 
-def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Optional[Mapping[str, Any]] = None,
+def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Optional[Mapping[str, Any]] = None,
         mask=None, weights=None, max_steps: int = 100, rtol: Optional[float] = None, atol: Optional[float] = None,
         spp: Optional[int] = None, max_depth: Optional[int] = None, noise_sigma: Optional[float] = None,
         callback: Optional[Callable[[Iteration], Any]] = None, bounds: Optional[Mapping[str, Any]] = None,
@@ -454,8 +631,11 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     radiance or an image path (``.exr``; ``.png`` with a warning). ``params``: parameter paths
     (``plastic.rho``, ``glass.eta``, ``floor.rho[0]``; see :func:`jaxrt.parameters`).
 
-    ``solver``: ``"lm"`` (optx.LevenbergMarquardt), ``"gauss-newton"``, ``"dogleg"``, ``"bfgs"``
-    (optx.BFGS on ``0.5 * sum r^2``) or ``"adam"`` (optax, ``learning_rate``). ``init``: start
+    ``solver``: ``"auto"`` (default: ``"bracket"`` for one scalar unknown, else ``"lm"``),
+    ``"lm"`` (optx.LevenbergMarquardt), ``"gauss-newton"``, ``"dogleg"``, ``"bfgs"`` (optx.BFGS
+    on ``0.5 * sum r^2``), ``"adam"`` (optax, ``learning_rate``) or ``"bracket"`` (one unknown
+    only: the minimum bracketed from the start's derivative, then Brent's method on the loss
+    values, :func:`_solve_bracket`; ``result.solver`` names the one that ran). ``init``: start
     values by path (number, or 3 values for a colour), else the scene's. ``mask``: ``True`` masks
     NaN/inf target pixels (otherwise they are an error) or a boolean array ``(H, W[, 3])`` (or a
     list per view) of pixels to use; ``weights``: non-negative per-pixel weights, same shapes.
@@ -510,6 +690,11 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
         for c in comps:
             if c.base not in s.params:
                 raise FitError(f"parameter {c.path!r} is not in scene {i} ({s.file or 'views must share materials'})")
+    if solver == "auto":
+        solver = "bracket" if len(comps) == 1 else "lm"
+    if solver == "bracket" and len(comps) != 1:
+        raise FitError(f"solver 'bracket' fits one scalar unknown, got {len(comps)} ({', '.join(c.name for c in comps)}); "
+                       "use 'lm'")
     x0, nudged = _params.initial_values(comps, scenes[0].params, init)
     warnings += nudged
     tgts, sqrtws, _ = prepare_targets(scenes, targets, mask, weights, warnings)
@@ -537,7 +722,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "lm", init: Opti
     run.record(u0, ev0.loss, float(np.linalg.norm(_grad(comps, u0, ev0))))
     run.hist["values"][0] = _params.by_path(comps, x0)  # exactly the start (not through u and back)
     try:
-        if solver == "adam":
+        if solver == "bracket":
+            result = _solve_bracket(run, u0, ev0, int(max_steps), rtol)
+        elif solver == "adam":
             result = _solve_adam(run, learning_rate, u0, ev0, int(max_steps), rtol, atol)
         else:
             result = _solve_optx(run, _stepper(solver, rtol, atol), u0, ev0, consts, int(max_steps), rtol)

@@ -13,6 +13,8 @@ import os
 import sys
 import time
 
+from ._fit import SOLVERS
+
 _FIT_HELP = """\
 Recover material parameters from target images.
 
@@ -95,7 +97,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="target image, linear .exr (a .png is accepted with a warning); repeat for several views")
     f.add_argument("--params", action="append", required=True, metavar="P,P,...",
                    help="parameter paths to fit, comma-separated (plastic.rho, glass.eta, floor.rho[0], ...)")
-    f.add_argument("--solver", default="lm", choices=("lm", "gauss-newton", "dogleg", "bfgs", "adam"))
+    f.add_argument("--solver", default="auto", choices=SOLVERS,
+                   help="auto (default): bracket for one scalar unknown, else lm")
     f.add_argument("--init", action="append", metavar="P=V,...",
                    help="start values, e.g. glass.eta=1.3,plastic.rho=[0.5,0.2,0.1] (default: the scene's)")
     f.add_argument("--bounds", action="append", metavar="P=LO:HI,...",
@@ -124,7 +127,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--height", type=int, default=120)
     d.add_argument("--spp", type=int, default=4,
                    help="samples per pixel (default 4, stratified: eta is differentiated as the antialiased pixel)")
-    d.add_argument("--solver", default="lm", choices=("lm", "gauss-newton", "dogleg", "bfgs", "adam"))
+    d.add_argument("--solver", default="auto", choices=SOLVERS,
+                   help="auto (default): bracket for one scalar unknown, else lm")
     d.add_argument("--max-steps", type=int, default=50)
     d.add_argument("-q", "--quiet", action="store_true")
     return p

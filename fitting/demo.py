@@ -46,7 +46,7 @@ def _relative_error(true, got):
     return float(np.max(np.abs(g - t) / np.abs(t)))
 
 
-def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver: str = "lm",
+def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver: str = "auto",
              max_steps: int = 50, callback=None, printer=print):
     import jaxrt
 

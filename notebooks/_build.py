@@ -401,7 +401,7 @@ sigma = 0.01 * target.mean()
 noisy = target + np.random.default_rng(0).normal(0.0, sigma, target.shape)
 show([noisy, jaxrt.render(scene, START)], ["target (1% noise)", "start values"])'''),
     code('''
-result = fitting.fit(scene, noisy, PATHS, init=START)      # solver="lm" by default
+result = fitting.fit(scene, noisy, PATHS, init=START)      # solver="auto": "lm" for several unknowns
 print(f"{result.solver}: {result.result} after {result.steps} steps, {result.wall_time_s:.1f} s "
       f"(the first fit of a scene includes compiling its Jacobian program)")
 display(Markdown(fitting.table(result, TRUE)))
@@ -498,7 +498,7 @@ and its gradient. Each fit reuses the compiled Jacobian program; only the solver
 anew. Time is wall time of the fit."""),
     code('''
 rows, runs = [], {}
-for solver in fitting.SOLVERS:
+for solver in ("lm", "gauss-newton", "dogleg", "bfgs", "adam"):  # "bracket" fits one unknown only
     r = fitting.fit(scene, target, PATHS, init=START, solver=solver, max_steps=60)
     runs[solver] = r
     err = max(rel_err(TRUE[p], r.recovered[p]) for p in PATHS)

@@ -251,18 +251,22 @@ def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
     import fitting
 
     target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
-    res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4)
+    res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4, solver="lm")
     assert res.edge_grad == ["glass.eta"] and res.success, res.result
     assert abs(res.recovered["glass.eta"] - ETA_TRUE) < 1e-8, res.recovered
     assert res.steps <= 30, res.steps  # one solve: no crawl, no restart (74 steps from 1.1 before)
     assert res.steps == len(res.loss_history) - 1 and res.loss == min(res.loss_history)
 
 
-@pytest.mark.parametrize("sampler", ["grid", "random"])
-def test_every_start_lands_with_the_other_samplers(sampler):
-    """The same five starts with the ``grid`` and ``random`` samplers (other sample positions, so
-    other crossings and other false stationary points of the point-sampled loss): every start
-    lands on the truth, in one solve of at most 40 steps, the pixel derivative used first."""
+@pytest.mark.parametrize("sampler", ["stratified", "grid", "random"])
+def test_one_eta_is_bracketed_from_every_start(sampler):
+    """One unknown: ``solver="auto"`` brackets the minimum and shrinks the bracket on the loss
+    values (Brent), checking the landing with the pixel derivative: every start lands on the
+    minimiser of the antialiased loss to 1e-8 relative, with every sampler, in at most 40
+    renders (issue 23: Levenberg-Marquardt from 1.1 ended at 2.24 on a 160x120 checker). The
+    other samplers put the samples elsewhere, so other crossings make other small minima of the
+    sampled loss; Levenberg-Marquardt with the pixel derivative, still what several unknowns
+    with an eta use, keeps its own five starts with the stratified sampler (above)."""
     import fitting
 
     doc = checker_doc()
@@ -271,9 +275,10 @@ def test_every_start_lands_with_the_other_samplers(sampler):
     target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
     for start in (1.1, 1.3, 1.6, 2.0, 2.5):
         res = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4)
-        assert res.success and res.edge_grad == ["glass.eta"], (start, res.result)
-        assert abs(res.recovered["glass.eta"] - ETA_TRUE) < 1e-6 * ETA_TRUE, (start, res.recovered)
-        assert res.steps <= 40 and res.timing["pixel_steps"] >= 1, (start, res.steps)
+        assert res.solver == "bracket" and res.success and res.edge_grad == ["glass.eta"], (start, res.result)
+        assert abs(res.recovered["glass.eta"] / ETA_TRUE - 1) < 1e-8, (start, res.recovered)
+        assert res.timing["calls"] <= 40 and res.timing["pixel_calls"] >= 1, (start, res.timing)
+        assert res.loss == min(res.loss_history) and res.steps == len(res.loss_history) - 1
 
 
 def test_fitting_fit_with_plain_ad_stops_at_false_stationary_points(scene):
@@ -284,7 +289,8 @@ def test_fitting_fit_with_plain_ad_stops_at_false_stationary_points(scene):
 
     target = np.asarray(_render(scene, _a(ETA_TRUE), spp=4))
     for start in (2.0, 2.5):
-        plain = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4, edge_grad="ad")
+        plain = fitting.fit(scene, target, ["glass.eta"], init={"glass.eta": start}, spp=4, edge_grad="ad",
+                            solver="lm")
         assert plain.edge_grad == []
         assert abs(plain.recovered["glass.eta"] - ETA_TRUE) > 0.1, plain.recovered
     one = fitting.fit(scene, np.asarray(_render(scene, _a(ETA_TRUE), spp=1)), ["glass.eta"],

@@ -177,10 +177,11 @@ def test_jacobian_by_parameter_equals_jacfwd(glass):
 
 
 @pytest.mark.parametrize("path", ALL)
-def test_lm_recovers_one_parameter(glass, path):
+def test_the_default_solver_recovers_one_parameter(glass, path):
+    """A colour (three unknowns) by Levenberg-Marquardt, a scalar by the bracket."""
     scene, target = glass
     res = fitting.fit(scene, target, [path], init={path: START[path]})
-    assert res.success, res.result
+    assert res.success and res.solver == ("lm" if isinstance(TRUE[path], list) else "bracket"), res.result
     assert 0.3 <= rel_err(TRUE[path], res.initial[path]) <= 0.5
     assert rel_err(TRUE[path], res.recovered[path]) < 1e-4
     assert not res.warnings
@@ -255,7 +256,7 @@ def test_two_views_fit_jointly(quads):
 # ----------------------------------------------------------------------------- solvers and results
 
 
-@pytest.mark.parametrize("solver", fitting.SOLVERS)
+@pytest.mark.parametrize("solver", [s for s in fitting.SOLVERS if s not in ("auto", "bracket")])
 def test_every_solver_reduces_the_loss(glass, solver):
     scene, target = glass
     seen = []
@@ -266,6 +267,20 @@ def test_every_solver_reduces_the_loss(glass, solver):
     assert all(np.isfinite(it.loss) and it.step_size >= 0 and it.elapsed > 0 for it in seen)
     if solver != "adam":
         assert rel_err(TRUE["plastic.p"], res.recovered["plastic.p"]) < 1e-3
+
+
+def test_auto_brackets_one_unknown_and_runs_lm_on_several(glass):
+    """``solver="auto"``: one scalar unknown is bracketed and shrunk with Brent's method (here
+    ``p``, no edge derivative: the start's plain-AD derivative gives the direction); several go
+    to Levenberg-Marquardt; ``"bracket"`` refuses several unknowns."""
+    scene, target = glass
+    one = fitting.fit(scene, target, ["plastic.p"], init={"plastic.p": START["plastic.p"]})
+    assert one.solver == "bracket" and one.success, one.result
+    assert rel_err(TRUE["plastic.p"], one.recovered["plastic.p"]) < 1e-6
+    assert one.loss == min(one.loss_history) and one.steps == len(one.loss_history) - 1
+    assert fitting.fit(scene, target, ALL, init=START, max_steps=1).solver == "lm"
+    with pytest.raises(fitting.FitError, match=r"solver 'bracket' fits one scalar unknown, got 3 \(plastic\.rho\[0\]"):
+        fitting.fit(scene, target, ["plastic.rho"], solver="bracket")
 
 
 def test_result_fields(glass):
