@@ -51,7 +51,8 @@ def fit_case(name, scene, target, params, init, env, truth):
     data = json.load(open(out))
     err = max(abs(data["recovered"][k] - v) / abs(v) for k, v in truth.items()) if truth else float("nan")
     proc = data.get("timing", {}).get("process", {})  # absent in revisions before the timing
-    return dict(case=name, wall=wall, steps=data["iterations"], compiles=proc.get("xla_compiles", ""),
+    return dict(case=name, wall=wall, steps=data["iterations"], renders=data.get("timing", {}).get("calls", ""),
+                solver=data.get("solver", ""), compiles=proc.get("xla_compiles", ""),
                 hits=proc.get("cache_hits", ""), err=err)
 
 
@@ -77,7 +78,8 @@ def main():
             wall, out = run([sys.executable, "-m", "fitting.cli", "demo", "-q"], e)
             steps = next((ln.split("after ")[1].split(" steps")[0] for ln in out.splitlines() if " steps; fit " in ln), "?")
             err = next((ln for ln in out.splitlines() if ln.startswith("relative error")), "")
-            rows.append(dict(case=f"fitting demo ({label})", wall=wall, steps=steps, compiles="", hits="",
+            rows.append(dict(case=f"fitting demo ({label})", wall=wall, steps=steps, renders="", solver="lm",
+                             compiles="", hits="",
                              err=max(float(t.split()[-1]) for t in err.split(":")[1].split(","))))
     if "eta" in cases:
         import jax
@@ -112,9 +114,11 @@ def main():
             row["case"] = f"bundled scene 160x120: p, eta, rho_s ({label})"
             rows.append(row)
         os.remove(scene_path)
-    lines = ["| case | wall s | steps | XLA compiles | cache hits | relative error |", "|---|---|---|---|---|---|"]
+    lines = ["| case | solver | wall s | steps | renders | XLA compiles | cache hits | relative error |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['wall']:.1f} | {r['steps']} | {r['compiles']} | {r['hits']} | {r['err']:.1e} |")
+        lines.append(f"| {r['case']} | {r['solver']} | {r['wall']:.1f} | {r['steps']} | {r['renders']} | {r['compiles']} "
+                     f"| {r['hits']} | {r['err']:.1e} |")
     text = "\n".join(lines)
     print(text)
     if args.out:

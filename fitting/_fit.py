@@ -439,13 +439,17 @@ def _solve_adam(run: _Run, learning_rate: float, u0, ev0, max_steps: int, rtol: 
 
 CGOLD = 0.5 * (3.0 - math.sqrt(5.0))  # the golden section's fraction, 0.382
 BRACKET_GROW, BRACKET_MAX_STEP = 2.0, 1.0  # bracketing: each step twice the last, at most 1 in u
+SCAN = np.linspace(-4.0, 1.5, 12)  # a bounded unknown's scan, in u (eta in (1, 4): 1.05 .. 3.45)
 
 
 def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
     """One unknown: bracket the minimum of the loss, shrink the bracket with Brent's method on
     the loss values, and check the landing with the pixel derivative.
 
-    - **Bracket** (:func:`_bracket`), from the derivative at the start (the pixel derivative for
+    - **Scan** (:func:`_scan`): a bounded unknown (eta, a colour channel) is first scanned at 12
+      points across its interval; the bracket is the lowest point and its neighbours.
+    - **Bracket** (:func:`_bracket`, an unbounded unknown or a lowest point at the scan's end),
+      from the derivative at the start (the pixel derivative for
       an edge eta): a first step of its Gauss-Newton length downhill (at least 4 difference
       steps, at most ``BRACKET_MAX_STEP`` in the solver's variable ``u``), then steps of twice
       the length until the loss rises; a first step that does not lower the loss is tried on
@@ -498,12 +502,14 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
     gn[u] = gauss_newton(u, ev0.plain() if getattr(ev0, "pixel", False) else ev0)[0]
     run.pixel, run.switched_at = False, 0  # the start's derivative gives the direction; values from here
     t = None  # the first bracketing step: from the derivative at the start, the landing's length after a jump
+    found = _scan(f, u, loss, budget) if c.constraint.kind == _params.INTERVAL and max_steps > len(SCAN) else None
     for landing in range(LANDING_CHECKS + 1):
         _, g, H = gauss_newton(u, ev)
         if t is None:
             t_min = max(4.0 * diff_step(u), 100.0 * tol(u))
             t = min(max(abs(g) / H if H > 0 else t_min, t_min), BRACKET_MAX_STEP)
-        found = _bracket(f, u, loss, -1.0 if g > 0 else 1.0, t, budget)
+        if found is None:
+            found = _bracket(f, u, loss, -1.0 if g > 0 else 1.0, t, budget)
         if found is None:
             return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
         checks = bool(run.problem.edge_paths) and landing < LANDING_CHECKS
@@ -522,12 +528,28 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
                     return _result_text(optx.RESULTS.nonlinear_max_steps_reached)
             break
         u_j, ev = jump
+        found = None
         u_j, loss = float(np.asarray(u_j)[0]), float(ev.loss)
         u, t = u_j, max(abs(u_j - x), 100.0 * tol(u_j))
         gn[u] = gauss_newton(u, ev)[0]
         if loss < run.best_loss:
             run.record(np.array([u]), loss, float(np.linalg.norm(_grad(run.comps, np.array([u]), ev))))
     return _result_text(optx.RESULTS.successful)
+
+
+def _scan(f, u0: float, f0: float, budget):
+    """A bounded unknown's scan: the loss at ``SCAN`` (12 points across the interval, in u) and at
+    the start; ``(lo, mid, hi, f(mid))`` around the lowest, or None (then bracketed from the
+    start) when the lowest is at an end of the scan. A loss can fall towards the far end of the
+    interval from a start on the wrong side of a ridge: a water surface seen from below
+    (eta 1.33), where from 1.6 on the loss falls as eta grows towards 4 (Snell's window shrinks
+    away from a misaligned checker); a start-based bracket follows it there."""
+    pts = sorted({float(x): None for x in SCAN} | {u0: None})
+    vals = [f0 if x == u0 else f(x) for x in pts]
+    i = int(np.argmin(vals))
+    if i in (0, len(pts) - 1):
+        return None
+    return pts[i - 1], pts[i], pts[i + 1], vals[i]
 
 
 def _bracket(f, ua: float, fa: float, s: float, t: float, budget):

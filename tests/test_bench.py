@@ -13,6 +13,8 @@ import pytest
 
 from jaxrt.cli import main
 
+pytestmark = pytest.mark.slow  # the bench compiles every knob's programs, and a fit sweep (5 min)
+
 SCENE = {
     "camera": {"eye": [0, 1, 4], "look_at": [0, 0.5, 0], "up": [0, 1, 0], "fov": 40, "width": 12, "height": 9},
     "render": {"spp": 1, "max_depth": 4},

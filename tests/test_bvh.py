@@ -293,6 +293,7 @@ def test_gradients_through_a_mesh_render(accel):
     check_grads(f, (x0,), order=1, modes=("fwd", "rev"), eps=1e-4)
 
 
+@pytest.mark.slow  # a glass mesh differentiated per route (40-100 s)
 @pytest.mark.parametrize("accel", ROUTES)
 def test_eta_of_a_glass_mesh_differentiates_on_every_route(accel):
     """Regression: a glass mesh under a point light, two bounces. The shadow rays' far end (the

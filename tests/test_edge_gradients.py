@@ -184,6 +184,7 @@ def test_a_fit_of_eta_from_far_starts_finds_the_truth(scene, start):
     assert abs(eta - ETA_TRUE) < 1e-5, f"stopped at {eta} from {start}"
 
 
+@pytest.mark.slow  # several programs / plain-AD fits that run to their step limit (50-100 s)
 def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(scene):
     """eta by difference, ``ambient`` (which enters affinely, so its exact derivative is a unit
     difference) by AD, in one jit-compiled program: forward mode (``jacfwd``, the jvp batched
@@ -258,7 +259,7 @@ def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
     assert res.steps == len(res.loss_history) - 1 and res.loss == min(res.loss_history)
 
 
-@pytest.mark.parametrize("sampler", ["stratified", "grid", "random"])
+@pytest.mark.parametrize("sampler", ["stratified"] + [pytest.param(s, marks=pytest.mark.slow) for s in ("grid", "random")])
 def test_one_eta_is_bracketed_from_every_start(sampler):
     """One unknown: ``solver="auto"`` brackets the minimum and shrinks the bracket on the loss
     values (Brent), checking the landing with the pixel derivative: every start lands on the
@@ -281,6 +282,47 @@ def test_one_eta_is_bracketed_from_every_start(sampler):
         assert res.loss == min(res.loss_history) and res.steps == len(res.loss_history) - 1
 
 
+WATER_ETA = 1.33
+
+
+def water_doc(width=64, height=48, tiles=6, size=6.0):
+    """A water surface (eta 1.33) seen from below, near its critical angle (48.8 degrees): inside
+    Snell's window a checker ceiling, outside it the pool floor by total internal reflection."""
+    s = size / tiles
+    shapes = [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "water"},
+              {"type": "plane", "point": [0, 2, 0], "normal": [0, -1, 0], "material": "white"},
+              {"type": "plane", "point": [0, -2, 0], "normal": [0, 1, 0], "material": "floor"}]
+    for i in range(tiles):
+        for j in range(tiles):
+            if (i + j) % 2:
+                shapes.append({"type": "quad", "corner": [-size / 2 + j * s, 2 - 1e-3, -size + i * s],
+                               "edge1": [s, 0, 0], "edge2": [0, 0, s], "material": "black"})
+    return {"camera": {"eye": [0, -1, 0.5], "look_at": [0, 0, -0.8], "up": [0, 1, 0], "fov": 60,
+                       "width": width, "height": height},
+            "render": {"spp": 4, "sampler": "stratified", "max_depth": 3},
+            "background": [0.1, 0.15, 0.3], "ambient": 1.0,
+            "materials": {"white": {"rho": 0.9}, "black": {"rho": 0.05}, "floor": {"rho": 0.4},
+                          "water": {"rho_r": 1, "rho_t": 1, "eta": WATER_ETA}},
+            "shapes": shapes}
+
+
+def test_the_eta_of_water_seen_from_below_is_found_from_every_start():
+    """Snell's window's edge (the total-internal-reflection boundary) moves with eta; from 1.6 up
+    the loss falls as eta grows towards 4 (the window shrinks away from a misaligned checker), so
+    a bracket from the start alone ends at 2.4-3.2: the scan across eta's interval finds the
+    basin, and every start lands on 1.33 to 1e-8."""
+    import fitting
+
+    scene = jaxrt.scene_from_dict(water_doc())
+    target = np.asarray(jaxrt.render(scene))
+    for start in (1.1, 1.3, 1.6, 2.0, 2.5):
+        res = fitting.fit(scene, target, ["water.eta"], init={"water.eta": start})
+        assert res.solver == "bracket" and res.success and res.edge_grad == ["water.eta"], (start, res.result)
+        assert abs(res.recovered["water.eta"] / WATER_ETA - 1) < 1e-8, (start, res.recovered)
+        assert res.timing["calls"] <= 40, (start, res.timing)
+
+
+@pytest.mark.slow  # several programs / plain-AD fits that run to their step limit (50-100 s)
 def test_fitting_fit_with_plain_ad_stops_at_false_stationary_points(scene):
     """The same fits forced to plain AD: from 2.0 and 2.5 they stop far from the truth (so the
     test above can fail); with one sample per pixel ``"auto"`` keeps plain AD (the pixel is the

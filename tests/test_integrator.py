@@ -47,6 +47,7 @@ def chunk(monkeypatch):
     return use
 
 
+@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
 @pytest.mark.parametrize("branching", ["wavefront", "tree", "sample"])
 def test_chunked_levels_render_the_same_image(chunk, branching):
     scene = jaxrt.scene_from_dict(GLASS)
@@ -61,6 +62,7 @@ def test_chunked_levels_render_the_same_image(chunk, branching):
         assert float(info["dropped_weight"]) == 0.0
 
 
+@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
 def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
     scene = jaxrt.scene_from_dict(GLASS)
     paths = ("glass.eta", "glass.rho_t", "floor.rho", "gold.rho_r", "gold.p")
@@ -81,6 +83,7 @@ def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
     check_grads(loss, (smooth,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
 @pytest.mark.parametrize("branching,capacity", [("wavefront", None), ("wavefront", 0.3), ("tree", None),
                                                 ("sample", None)])
 def test_lazy_reads_give_the_same_image_and_gradients(monkeypatch, branching, capacity):

@@ -92,6 +92,7 @@ def test_the_rule_is_swapped_only_while_active_and_nests():
     assert ad.primitive_linearizations[C.cond_p] is jax_rule
 
 
+@pytest.mark.slow  # two gradient programs of a glass scene (90 s)
 def test_render_gradients_are_the_same_with_and_without_the_rule(monkeypatch):
     """The glass scene (mirror and glass: chunked levels, refraction bending the rays) at a small
     size: value and gradient w.r.t. reflectances and ``eta`` bitwise equal to JAX's own rule."""

@@ -29,7 +29,8 @@ LLVM = (os.environ.get("DRJIT_LIBLLVM_PATH", jm.LIBLLVM19) == jm.LIBLLVM19 and o
         and jm.available("llvm_ad_rgb"))
 VARIANT = "scalar_rgb" if jm.available("scalar_rgb") else "llvm_ad_rgb" if LLVM else None  # probed last: set
 GLASS_VARIANT = "llvm_ad_rgb" if LLVM else VARIANT
-pytestmark = pytest.mark.skipif(VARIANT is None, reason="no Mitsuba variant (scalar_rgb, llvm_ad_rgb) can be set")
+pytestmark = [pytest.mark.slow,  # cross-checks against Mitsuba 3 at high spp
+              pytest.mark.skipif(VARIANT is None, reason="no Mitsuba variant (scalar_rgb, llvm_ad_rgb) can be set")]
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -12,6 +12,8 @@ import pytest
 
 import jaxrt
 
+pytestmark = pytest.mark.slow  # four simulated devices in a subprocess (3 min)
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 

@@ -600,6 +600,7 @@ SCALED_PATHS = ["floor.rho", "floor.rho_r", "plastic.rho_s", "plastic.p", "glass
                 "lights[0].power", "lights[1].irradiance", "ambient", "background"]
 
 
+@pytest.mark.slow  # value, gradient and jacfwd of two scaled scenes (50-60 s)
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_scenes_scaled_by_1e3_either_way(dtype):
     with precision(dtype) as dt:
