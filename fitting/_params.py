@@ -17,7 +17,6 @@ interval's width (or ``NUDGE * max(1, |lo|)`` above a lower bound), with a warni
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from typing import Mapping, Optional, Sequence
 
@@ -25,10 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jaxrt
+
 INTERVAL, POSITIVE = 0, 1
 NUDGE = 1e-3
-COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")
-_PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>\d+)\])?$")
 
 
 class FitError(ValueError):
@@ -84,7 +83,7 @@ def field_of(base: str) -> str:
 
 def default_constraint(base: str) -> Constraint:
     field = field_of(base)
-    if field in COLOR_FIELDS:
+    if field in jaxrt.COLOR_FIELDS:
         return Constraint(INTERVAL, 0.0, 1.0)
     if field == "eta":
         return Constraint(INTERVAL, 1.0, 4.0)
@@ -131,21 +130,12 @@ class Component:
 
 
 def parse_path(path: str, scene_params: Mapping[str, np.ndarray]) -> tuple[str, Optional[int]]:
-    """``"floor.rho[1]"`` -> ``("floor.rho", 1)``, checked against the scene's parameters."""
-    m = _PATH.match(path.strip()) if isinstance(path, str) else None
-    base, channel = (m.group("base"), m.group("channel")) if m else (str(path), None)
-    if base not in scene_params:
-        valid = ", ".join(sorted(scene_params))
-        raise FitError(f"unknown parameter path {path!r}; valid paths: {valid} "
-                       "(a colour takes [0], [1] or [2] for one channel)")
-    ndim = np.ndim(scene_params[base])
-    if channel is not None:
-        if ndim == 0:
-            raise FitError(f"parameter {base!r} is a number; it has no channel [{channel}]")
-        if int(channel) > 2:
-            raise FitError(f"parameter {path!r}: channel must be 0, 1 or 2")
-        return base, int(channel)
-    return base, None
+    """``"floor.rho[1]"`` -> ``("floor.rho", 1)``, checked against the scene's parameters
+    (:func:`jaxrt.parse_path`; its errors as :class:`FitError`)."""
+    try:
+        return jaxrt.parse_path(path, scene_params)
+    except jaxrt.PathError as e:
+        raise FitError(str(e)) from None
 
 
 def components(paths: Sequence[str], scene_params: Mapping[str, np.ndarray],

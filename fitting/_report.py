@@ -20,11 +20,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import numpy as np
+
+from jaxrt.io import atomic_write
 
 from ._params import INTERVAL, Component, hint
 
@@ -136,20 +137,6 @@ def _group(comps: Sequence[Component], members: Sequence[int]):
 
 
 # ----------------------------------------------------------------------------- output files
-
-
-def atomic_write(path: str, write) -> None:
-    """Write through a temporary file beside ``path`` and rename, so ``path`` is whole or untouched."""
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _json_safe(x):

@@ -229,7 +229,7 @@ def _mitsuba_rows(doc, base_dir, ref, spps, depth, repeats, progress) -> list[Ro
 
 def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
     """Write ``bench.md``, ``bench.csv`` and ``pareto.png`` into ``out_dir``; return their paths."""
-    from .io import _atomic
+    from .io import atomic_write
 
     os.makedirs(out_dir, exist_ok=True)
     paths = {k: os.path.join(out_dir, f) for k, f in (("md", "bench.md"), ("csv", "bench.csv"), ("png", "pareto.png"))}
@@ -283,7 +283,7 @@ def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
         fig.savefig(tmp, dpi=120, format="png")
         plt.close(fig)
 
-    _atomic(paths["md"], write_md)
-    _atomic(paths["csv"], write_csv)
-    _atomic(paths["png"], write_png)
+    atomic_write(paths["md"], write_md)
+    atomic_write(paths["csv"], write_csv)
+    atomic_write(paths["png"], write_png)
     return paths

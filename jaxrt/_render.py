@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import re
 import weakref
 from typing import Mapping, Optional
 
@@ -18,11 +17,11 @@ from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
 from ._linearize import forwarding
 from ._math import V3
+from ._paths import parse_path
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
 from .geometry._patch import resolve_and_prepare as resolve_accel
 
 DEFAULT_CAPACITY = 2.0  # wavefront rays per level per camera ray: level 1 is always exact
-_PATH = re.compile(r"^(?P<base>.+?)(\[(?P<channel>[0-2])\])?$")
 
 
 def parameters(scene: Scene) -> dict[str, Array]:
@@ -30,17 +29,6 @@ def parameters(scene: Scene) -> dict[str, Array]:
     ``plastic.rho``, ``lights[0].power``, ``ambient``, ``background``, ...)."""
     dtype = jnp.result_type(float)
     return {k: jnp.asarray(v, dtype) for k, v in scene.params.items()}
-
-
-def split_path(scene: Scene, path: str) -> tuple[str, Optional[int]]:
-    """``"floor.rho[1]"`` -> ``("floor.rho", 1)``; raises ``KeyError`` for an unknown path."""
-    m = _PATH.match(path)
-    base, channel = (m.group("base"), m.group("channel")) if m else (path, None)
-    if base not in scene.params:
-        raise KeyError(f"unknown parameter path {path!r}; known: {', '.join(sorted(scene.params))}")
-    if channel is not None and np.ndim(scene.params[base]) == 0:
-        raise KeyError(f"parameter {base!r} is a number, it has no channel [{channel}]")
-    return base, None if channel is None else int(channel)
 
 
 def merge(scene: Scene, overrides: Optional[Mapping[str, Array]], dtype) -> dict[str, Array]:
@@ -52,7 +40,7 @@ def merge(scene: Scene, overrides: Optional[Mapping[str, Array]], dtype) -> dict
     for the whole 32x32 render)."""
     params: dict = {k: np.asarray(v, dtype) for k, v in scene.params.items()}
     for path, value in (overrides or {}).items():
-        base, channel = split_path(scene, path)
+        base, channel = parse_path(path, scene.params)
         value = jnp.asarray(value, dtype)
         if channel is None:
             params[base] = jnp.broadcast_to(value, np.shape(scene.params[base])).astype(dtype)
@@ -69,7 +57,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     differentiated) defaults to "nothing is varied"; :func:`render` passes "no parameter value is
     traced", so a render with concrete parameter values is lazy too."""
     s = scene.settings
-    varied = {split_path(scene, p)[0] for p in varied}
+    varied = {parse_path(p, scene.params)[0] for p in varied}
 
     def live(path):
         return path in varied or bool(np.any(scene.params[path] != 0))

@@ -24,7 +24,7 @@ from .geometry._patch import accelerate
 from .geometry._mesh import load_mesh
 
 MATERIAL_FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")
-COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")
+COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")  # the material fields that are colours (3 channels)
 FRESNEL = ("none", "exact", "schlick")
 SAMPLERS = ("center", "grid", "stratified", "random")
 

@@ -31,7 +31,9 @@ def _check_image(image) -> np.ndarray:
     return a
 
 
-def _atomic(path: str, write) -> None:
+def atomic_write(path: str, write) -> None:
+    """``write(tmp)`` to a temporary file beside ``path``, then rename it to ``path``: the file
+    is whole or untouched (an existing one is replaced only by a complete new one)."""
     d = os.path.dirname(os.path.abspath(path))
     suffix = os.path.splitext(path)[1]
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=d)
@@ -69,7 +71,7 @@ def save_image(path: str | os.PathLike, image) -> None:
             skimage.io.imsave(tmp, data, check_contrast=False)
     else:
         raise ValueError(f"{path}: unsupported image type {ext!r} (use .exr or .png)")
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def load_image(path: str | os.PathLike) -> np.ndarray:

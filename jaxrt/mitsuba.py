@@ -91,6 +91,8 @@ import tempfile
 
 import numpy as np
 
+from .io import atomic_write
+
 LIBLLVM19 = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"
 PLANE_MIN_HALF_SIZE, PLANE_MAX_HALF_SIZE = 10.0, 1e3  # times the scene size, see _plane_half_size
 
@@ -370,9 +372,10 @@ def _write_ply(v, f, n):
     data = header.encode() + verts + faces.tobytes()
     path = os.path.join(_mesh_dir(), hashlib.sha1(data).hexdigest() + ".ply")
     if not os.path.exists(path):
-        with open(path + ".tmp", "wb") as fh:
-            fh.write(data)
-        os.replace(path + ".tmp", path)
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+        atomic_write(path, write)
     return path
 
 

@@ -548,3 +548,20 @@ def test_comment_keys_never_change_the_outcome(data):
         obj = data.draw(st.sampled_from([c for c in _containers(d) if isinstance(_get(d, c), dict)]))
         _get(d, obj)["_" + data.draw(st.text(max_size=4))] = data.draw(json_values)
     assert _check_outcome(d) is not None
+
+
+def test_parameter_paths_parse_in_one_place():
+    """``jaxrt.parse_path`` is the one parser of parameter paths (``render``'s overrides,
+    ``fitting``'s ``--params``): a whole parameter, one channel of a colour, blanks ignored;
+    an unknown path names the valid ones, and a number has no channel."""
+    params = {"floor.rho": np.ones(3), "glass.eta": np.asarray(1.5)}
+    assert jaxrt.parse_path("floor.rho", params) == ("floor.rho", None)
+    assert jaxrt.parse_path(" floor.rho[2] ", params) == ("floor.rho", 2)
+    assert jaxrt.parse_path("glass.eta", params) == ("glass.eta", None)
+    with pytest.raises(jaxrt.PathError, match=r"unknown parameter path 'floor\.rhoo'; valid paths: floor\.rho, glass\.eta"):
+        jaxrt.parse_path("floor.rhoo", params)
+    with pytest.raises(KeyError, match=r"'glass\.eta' is a number; it has no channel \[0\]"):
+        jaxrt.parse_path("glass.eta[0]", params)
+    with pytest.raises(jaxrt.PathError, match=r"'floor\.rho\[3\]': channel must be 0, 1 or 2"):
+        jaxrt.parse_path("floor.rho[3]", params)
+    assert jaxrt.COLOR_FIELDS == ("rho", "rho_s", "rho_r", "rho_t")
