@@ -3,9 +3,11 @@
 A *level* is a batch of rays with the same number of bounces behind them. Each level is
 intersected, shaded (its local terms are added, times the path weight, to the pixel sample
 the ray belongs to) and turned into the next level's rays: mirror rays with weight
-``w_r`` and refracted rays with weight ``w_t``. The program is unrolled over levels, so
-compile time grows linearly with ``max_depth``, and each level is rematerialized in reverse
-mode (``jax.checkpoint``), so memory holds one level's intermediates at a time.
+``w_r`` and refracted rays with weight ``w_t``. Levels whose batches have the same size (all
+after the first, except in the exact tree) run as one ``lax.scan`` (:func:`trace`), so compile
+time does not grow with ``max_depth``; the exact tree is unrolled, its batches doubling per
+level. Each level is rematerialized in reverse mode (``jax.checkpoint``), so memory holds one
+level's intermediates at a time.
 
 Every level after the first is *compacted* (its live rays first, in order: ``_compact``) and
 run in chunks, a ``lax.scan`` whose chunks without a live ray take a ``lax.cond`` branch that

@@ -3,8 +3,9 @@
 This module converts the JSON dict of a scene into a Mitsuba 3 scene dict and renders
 it so that Mitsuba estimates the *same* quantity as our Whitted-style renderer, for the
 subset of the format that Mitsuba can express.  Anything outside that subset raises
-``ValueError`` naming the offending field.  The module is standalone (it imports
-nothing from ``jaxrt``) and imports Mitsuba lazily, inside functions.
+``ValueError`` naming the offending field.  The module is independent of the renderer (it
+imports nothing from ``jaxrt`` but the atomic file write of ``jaxrt.io``) and imports Mitsuba
+lazily, inside functions.
 
 Mappings (each checked against closed forms or ray casts, see
 ``tests/test_mitsuba_bridge.py``):
