@@ -1,4 +1,4 @@
-"""Reference-renderer bridge: scene documents (SCENE_FORMAT.md, format 1) -> Mitsuba 3.
+"""Reference-renderer bridge: scene documents (docs/scene-format.md, format 1) -> Mitsuba 3.
 
 This module converts the JSON dict of a scene into a Mitsuba 3 scene dict and renders
 it so that Mitsuba estimates the *same* quantity as our Whitted-style renderer, for the
