@@ -343,8 +343,11 @@ def test_closest_hit_packs_kind_index_and_far_root_into_one_integer():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     kinds = set(np.unique(np.asarray(kind)).tolist())
     assert {MISS, SPHERE, PLANE, PATCH} <= kinds and np.asarray(far).any() and not np.asarray(far).all()
+    from jaxrt.geometry import FAR_BIT, KINDS, MAX_INDEX
+
+    assert max(KINDS) < FAR_BIT and MAX_INDEX == 2**28 - 1  # every kind below the far-root bit
     k = jnp.asarray([MISS, SPHERE, PLANE, PATCH, SPHERE], jnp.int32)
-    i = jnp.asarray([0, 1, 7, 2**28 - 1, 2**28 - 1], jnp.int32)
+    i = jnp.asarray([0, 1, 7, MAX_INDEX, MAX_INDEX], jnp.int32)
     f = jnp.asarray([False, True, False, False, True])
     for a, b in zip(_unpack(_pack(k, i, f)), (k, i, f)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

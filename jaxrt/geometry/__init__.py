@@ -21,6 +21,12 @@ from ._plane import Planes
 from ._sphere import Spheres
 
 MISS, SPHERE, PLANE, PATCH = 0, 1, 2, 3
+KINDS = (MISS, SPHERE, PLANE, PATCH)  # a new kind: add it here, and the search result's packing makes room
+KIND_BITS = max(1, (len(KINDS) - 1).bit_length())  # the low bits of a packed search result (_pack)
+FAR_BIT = 1 << KIND_BITS  # the next bit: the sphere's far root
+INDEX_SHIFT = KIND_BITS + 1  # the index above them
+INDEX_SCALE = 1 << INDEX_SHIFT
+MAX_INDEX = (2**31 - 1) // INDEX_SCALE  # the largest primitive index of a kind that packs into int32
 SEARCH = "jaxrt.search"  # the name of every intersection search's (non-differentiated) result
 
 
@@ -63,17 +69,17 @@ def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
 
 
 def _pack(kind, index, far):
-    """The search's result as one integer per ray, ``8 * index + 4 * far + kind`` (indices
-    below 2^28): XLA CPU computes each output of a fusion in a loop of its own, which runs the
+    """The search's result as one integer per ray, ``INDEX_SCALE * index + FAR_BIT * far + kind``
+    (``8 * index + 4 * far + kind`` for the four kinds; indices up to ``MAX_INDEX``): XLA CPU computes each output of a fusion in a loop of its own, which runs the
     whole search again for each (measured, against a kind, an index, a far flag and the
     distance: the mirror scene's forward render 0.87x the time at spp 16, 0.91x at spp 4,
     glass 0.96x, diffuse 0.96x). The rebuild (:func:`surface`) recomputes the distance,
     differentiably."""
-    return index * 8 + jnp.where(far, 4, 0) + kind
+    return index * INDEX_SCALE + jnp.where(far, FAR_BIT, 0) + kind
 
 
 def _unpack(code) -> Hit:
-    return Hit(code & 3, code >> 3, (code & 4) != 0)
+    return Hit(code & (FAR_BIT - 1), code >> INDEX_SHIFT, (code & FAR_BIT) != 0)
 
 
 def _full(o: V3, d: V3):
