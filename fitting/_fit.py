@@ -480,15 +480,18 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
         JJ = float(Ju @ Ju)
         return (-float(Ju @ ev.r) / JJ if JJ > 0 and math.isfinite(JJ) else math.nan), float(Ju @ ev.r), JJ
 
-    def f(u):
+    def keep(u, ev) -> float:
+        """The loss at ``u``: its Gauss-Newton step kept, recorded when it is the lowest yet."""
         uu = np.array([u])
-        ev = run.evaluate(uu, pixel=False)
-        budget["evals"] += 1
         loss = float(ev.loss) if math.isfinite(ev.loss) else math.inf
         gn[u] = gauss_newton(u, ev)[0]
         if loss < run.best_loss:
             run.record(uu, loss, float(np.linalg.norm(_grad(run.comps, uu, ev))))
         return loss
+
+    def f(u):
+        budget["evals"] += 1
+        return keep(u, run.evaluate(np.array([u]), pixel=False))
 
     def tol(u):  # Brent's tolerance in u: 0.01 rtol of the user value
         return 0.01 * rtol * max(abs(float(c.constraint.forward(u))), 1e-12) / max(
@@ -499,7 +502,7 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
         return max([run.problem.steps[p] / d for p in run.problem.edge_paths], default=0.0)
 
     u, loss, ev = float(np.asarray(u0)[0]), float(ev0.loss), ev0
-    gn[u] = gauss_newton(u, ev0.plain() if getattr(ev0, "pixel", False) else ev0)[0]
+    gn[u] = gauss_newton(u, ev0.plain() if ev0.pixel else ev0)[0]
     run.pixel, run.switched_at = False, 0  # the start's derivative gives the direction; values from here
     t = None  # the first bracketing step: from the derivative at the start, the landing's length after a jump
     found = _scan(f, u, loss, budget) if c.constraint.kind == _params.INTERVAL and max_steps > len(SCAN) else None
@@ -529,11 +532,8 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
             break
         u_j, ev = jump
         found = None
-        u_j, loss = float(np.asarray(u_j)[0]), float(ev.loss)
-        u, t = u_j, max(abs(u_j - x), 100.0 * tol(u_j))
-        gn[u] = gauss_newton(u, ev)[0]
-        if loss < run.best_loss:
-            run.record(np.array([u]), loss, float(np.linalg.norm(_grad(run.comps, np.array([u]), ev))))
+        u = float(np.asarray(u_j)[0])
+        t, loss = max(abs(u - x), 100.0 * tol(u)), keep(u, ev)
     return _result_text(optx.RESULTS.successful)
 
 
