@@ -4,6 +4,10 @@ Data flows one way: scene file -> :class:`Scene` (static structure + parameters)
 rays -> intersect -> shade -> recurse -> image.
 """
 
+from . import _compat
+
+_compat.apply()  # before JAX starts its backend: known miscompiles of the supported releases
+
 from ._cache import CompileCounter as CompileCounter
 from ._cache import cache_dir as cache_dir
 from ._cache import enable_cache as enable_cache
@@ -14,6 +18,7 @@ from ._render import parameters as parameters
 from ._render import render as render
 from ._render import render_batch as render_batch
 from ._scene import COLOR_FIELDS as COLOR_FIELDS
+from ._tricks import plain as plain
 from ._scene import Scene as Scene
 from ._scene import load_scene as load_scene
 from ._scene import scene_from_dict as scene_from_dict
@@ -22,4 +27,4 @@ from .io import load_image as load_image
 from .io import save_image as save_image
 
 __all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image",
-           "enable_cache", "cache_dir", "CompileCounter", "parse_path", "PathError", "COLOR_FIELDS"]
+           "enable_cache", "cache_dir", "CompileCounter", "parse_path", "PathError", "COLOR_FIELDS", "plain"]

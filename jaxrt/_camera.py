@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._math import V3, computed, normalize, uniform_at
+from ._math import V3, normalize, uniform_at
+from ._tricks import computed
 
 
 def frame(eye, look_at, up):

@@ -46,9 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading
-from ._math import V3, SymbolicZero, computed, derivative_in_memory, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
-from ._linearize import forwarding
-from ._math import move as move_tangent
+from ._math import V3, SymbolicZero, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
+from ._tricks import computed, derivative_in_memory, forwarding
+from ._tricks import move as move_tangent
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
 
@@ -81,6 +81,7 @@ class Plan:
     # dead chunks read nothing: for renders with no varied parameter. Differentiated, it is exact
     # but slower (each read's transpose adds a whole level's cotangents per chunk).
     lazy: bool = False
+    tricks: tuple[str, ...] = ()  # the active ``jaxrt._tricks`` when the plan was made (a program per set)
 
     @property
     def uses_fresnel(self) -> bool:

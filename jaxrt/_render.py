@@ -15,7 +15,8 @@ from jaxtyping import Array, Float
 from . import _edge
 from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
-from ._linearize import forwarding
+from . import _tricks
+from ._tricks import forwarding
 from ._math import V3
 from ._paths import parse_path
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
@@ -100,6 +101,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         fresnel=fres, can_reflect=can_reflect, can_refract=can_refract,
         accel=resolve_accel(scene.geometry.patches, accel or "auto"),
         lazy=not varied if lazy is None else bool(lazy),  # nothing differentiated: chunks read their own rays
+        tricks=_tricks.active(),
     )
 
 
@@ -193,7 +195,7 @@ def _on_device(scene: Scene, dtype) -> Scene:
     return hit[1]
 
 
-@forwarding  # differentiated: the compiled call's conditionals forward their operands (``_linearize``)
+@forwarding  # differentiated: the compiled call's conditionals forward their operands (``_tricks``)
 def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: Optional[int] = None,
            max_depth: Optional[int] = None, sampler: Optional[str] = None, seed: Optional[int] = None,
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,

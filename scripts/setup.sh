@@ -8,4 +8,4 @@ if [ ! -e /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1 ] && command -v apt-get >/de
     (apt-get update -qq && apt-get install -y -qq libllvm19 >/dev/null) || echo "setup: libllvm19 not installed; Mitsuba's llvm variant will be skipped" >&2
   fi
 fi
-python -m pip install -q -e ".[test,embree]"
+python -m pip install -q -c scripts/constraints.txt -e ".[test,embree]"

@@ -8,6 +8,8 @@ import tempfile
 import jax
 import pytest
 
+import jaxrt  # noqa: F401  first: its known-issue work-arounds set XLA_FLAGS before JAX's backend starts
+
 jax.config.update("jax_enable_x64", True)
 
 # Compiled programs are shared through a persistent compilation cache, one per test run (a fresh

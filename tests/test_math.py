@@ -1,5 +1,5 @@
 """The building blocks of ``jaxrt._math``: V3 (vectors as components), ``select``, ``take`` and
-``rows`` (few-equation selects and small-table lookups), ``materialize``, ``tangent_zero`` and the counter-based
+``rows`` (few-equation selects and small-table lookups), ``tangent_zero`` and the counter-based
 ``uniform_at``."""
 
 import inspect
@@ -11,8 +11,8 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxrt._camera import camera_rays, offsets
-from jaxrt._math import (TAKE_SELECT_MAX, V3, as_v3, computed, cross, dot, materialize, normalize, rows, scale, select, take,
-                         tangent_zero, uniform_at, where)
+from jaxrt._math import (TAKE_SELECT_MAX, V3, as_v3, cross, dot, normalize, rows, scale, select, take, tangent_zero,
+                         uniform_at, where)
 from jaxrt._optics import reflect, refract
 from jaxrt._shading import lambert, phong
 
@@ -129,22 +129,6 @@ def test_take_of_a_table_given_row_by_row_reads_the_same_and_differentiates_only
         assert (by_rows, stacked) == (2, n + 1)  # the loss's own sum, and one per row differentiated
 
 
-def test_materialize_is_the_identity_in_value_and_in_both_derivatives():
-    tree = (V3.of(A), jnp.asarray(S), jnp.arange(50), jnp.asarray(S) > 1.0)
-    out = jax.jit(materialize)(tree)
-    for x, y in zip(jax.tree.leaves(tree), jax.tree.leaves(out)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # zeros, NaN and negative zero as the first element: the predicate is still true
-    for first in (0.0, -0.0, np.nan, -np.inf):
-        x = jnp.asarray(S).at[0].set(first)
-        np.testing.assert_array_equal(np.asarray(jax.jit(materialize)(x)), np.asarray(x))
-    np.testing.assert_array_equal(np.asarray(jax.jit(materialize)(jnp.zeros(4, bool))), np.zeros(4, bool))
-    f = lambda s: jnp.sum(jnp.sin(materialize(V3.of(A) * s).stack()))
-    check_grads(f, (jnp.asarray(S),), order=2, modes=("fwd", "rev"))
-    # under vmap the cond becomes a select: still the identity
-    np.testing.assert_allclose(np.asarray(jax.vmap(materialize)(jnp.asarray(A))), A)
-
-
 def test_tangent_zero_is_exactly_zero_and_makes_a_carry_differentiable_from_the_start(monkeypatch):
     """``tangent_zero(like)``: 0.0 whatever ``like`` holds (inf and NaN included), derivative 0
     (finite), and a scan carry that starts at a constant and is made differentiable with it is
@@ -179,51 +163,6 @@ def test_tangent_zero_is_exactly_zero_and_makes_a_carry_differentiable_from_the_
         count[inst] = len(passes)
         np.testing.assert_allclose(float(g), 3 * 1.75, rtol=1e-6)  # c3 = 1.75 x per component
     assert count == {False: 2, True: 1}
-
-
-def test_materialize_is_a_fusion_boundary():
-    """The point of it: XLA may not recompute the producer of a materialized value in its
-    consumers, so the compiled program holds a conditional."""
-    f = lambda x: jnp.sum(materialize(jnp.sin(x) * 2.0)) + jnp.max(materialize(jnp.sin(x) * 2.0))
-    text = jax.jit(f).lower(jnp.ones(1000)).compile().as_text()
-    assert "conditional" in text
-
-
-def test_computed_is_f_in_value_and_in_both_derivatives_and_keeps_symbolic_zeros():
-    f = lambda x, y, i, c: (jnp.sin(x) * y + c, y * 2.0, i * 3)  # c: a Python number, a constant
-    x, y, i = jnp.asarray(S), jnp.asarray(S)[::-1] + 1.0, jnp.arange(S.size)
-    out = jax.jit(lambda x, y: computed(f, x, y, i, 0.5))(x, y)
-    for a, b in zip(out, f(x, y, i, 0.5)):  # jit against op by op: rounding (fused multiply-adds)
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
-    check_grads(lambda x, y: computed(f, x, y, i, 0.5)[0], (x, y), order=2, modes=("fwd", "rev"))
-    check_grads(lambda x, y: jnp.sum(computed(f, x, y, i, 0.5)[1] * x), (x, y), order=1, modes=("fwd", "rev"))
-    np.testing.assert_allclose(np.asarray(jax.vmap(lambda x: computed(f, x, y, i, 0.5)[0])(jnp.stack([x, 2 * x]))),
-                               np.asarray(jnp.stack([f(x, y, i, 0.5)[0], f(2 * x, y, i, 0.5)[0]])))
-    # a result that depends on no differentiated argument has no tangent: differentiated in x
-    # only, the JVP of ``out[1] * x`` has no ``0 * x`` (``materialize``'s rule makes the zero)
-    muls = lambda fn: str(jax.make_jaxpr(lambda x, t: jax.jvp(fn, (x,), (t,)))(x, x)).count(" mul ")
-    assert muls(lambda x: computed(f, x, y, i, 0.5)[1] * x) == muls(lambda x: materialize(f(x, y, i, 0.5))[1] * x) - 1
-
-
-def test_computed_is_a_fusion_boundary_without_a_copy():
-    """Its point: consumers read ``f``'s results from memory (the compiled program keeps the
-    conditional, ``f`` in it once, even where ``f`` is elementwise and XLA would turn a two-way
-    conditional into a select), and nothing is copied; also inlined into a caller's ``jit`` whose
-    arrays are constants (the predicate is not folded) and under ``vmap``."""
-    f = lambda x: jnp.sin(x) * 2.0 + jnp.cos(x)
-    g = lambda x: (lambda s: jnp.sum(s) + jnp.max(s))(computed(f, x))
-
-    def check(text):
-        assert " conditional(" in text and text.count(" sine(") == 1
-        assert "f32[1000]{0} copy(" not in text
-
-    check(jax.jit(g).lower(jnp.ones(1000, jnp.float32)).compile().as_text())
-    c = jnp.ones(1000, jnp.float32)
-    check(jax.jit(lambda s: jax.jit(g)(c) * s).lower(1.0).compile().as_text())
-    vm = jax.jit(jax.vmap(g)).lower(jnp.ones((2, 1000), jnp.float32)).compile().as_text()
-    assert " conditional(" in vm and vm.count(" sine(") == 1
-    # nothing traced to decide on: f itself, folded by XLA
-    np.testing.assert_allclose(np.asarray(jax.jit(lambda: computed(f, np.ones(3)))()), f(np.ones(3)), rtol=1e-6)
 
 
 def test_uniform_at_depends_only_on_key_and_index_and_is_uniform():
@@ -271,69 +210,6 @@ def test_camera_rays_put_each_sample_where_offsets_says(sampler, spp):
     want /= np.linalg.norm(want, axis=1, keepdims=True)
     np.testing.assert_allclose(d.stack(), want, atol=1e-14)
     np.testing.assert_array_equal(o.stack(), np.broadcast_to([0.0, 1.0, 3.0], want.shape))
-
-
-def test_move_is_the_compaction_gather_and_stays_a_gather_in_both_modes():
-    """``move`` (a compaction's tangent map): slots filled by ``src``, zero where no candidate
-    fills them; forward and reverse mode against differences (order 2), the reverse mode a
-    gather by ``slot`` (no scatter in the gradient's program); under ``vmap`` and ``jacfwd``."""
-    from jaxrt._math import move
-
-    src = jnp.asarray([0, 2, 3, 0])  # slots 0-2 hold candidates 0, 2, 3; slot 3 is dead
-    slot = jnp.asarray([0, 4, 1, 2])  # candidate 1 has no slot (4 = len(src))
-    x = jnp.asarray([1.0, 2.0, 3.0, 4.0], jnp.float64)
-    np.testing.assert_array_equal(np.asarray(move(x, src, slot)), [1.0, 3.0, 4.0, 0.0])
-    np.testing.assert_array_equal(np.asarray(jax.jit(move)(x, src, slot)), [1.0, 3.0, 4.0, 0.0])
-    f = lambda x: move(x * x, src, slot)
-    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
-    expect = np.zeros((4, 4))
-    expect[0, 0], expect[1, 2], expect[2, 3] = 2.0, 6.0, 8.0
-    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), expect)
-    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), expect)
-    batch = jnp.stack([x, 2 * x])
-    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda x: move(x, src, slot))(batch)),
-                                  [[1.0, 3.0, 4.0, 0.0], [2.0, 6.0, 8.0, 0.0]])
-    # per-batch permutations (vmapped indices) take the plain gather
-    np.testing.assert_array_equal(np.asarray(jax.vmap(move)(batch, jnp.stack([src, src]), jnp.stack([slot, slot]))),
-                                  [[1.0, 3.0, 4.0, 0.0], [2.0, 6.0, 8.0, 0.0]])
-    text = str(jax.make_jaxpr(jax.grad(lambda x: jnp.sum(f(x) * jnp.arange(4.0))))(x))
-    assert "jaxrt_unmove" in text and "scatter" not in text
-    hlo = jax.jit(jax.grad(lambda x: jnp.sum(f(x) * jnp.arange(4.0)))).lower(x).as_text()
-    assert "scatter" not in hlo
-
-
-def test_derivative_in_memory_is_the_identity_whose_derivatives_pass_a_conditional():
-    """``derivative_in_memory``: the value itself; derivatives in both modes against differences
-    (order 2) and exact Jacobians; the tangent and, transposed, the cotangent pass through a
-    conditional (the fusion boundary), a symbolic-zero tangent passes through as none; under
-    ``vmap`` (a batched predicate: a select, same values) and ``jit``."""
-    from jaxrt._math import derivative_in_memory
-
-    x = jnp.asarray([0.5, -1.0, 2.0], jnp.float64)
-    np.testing.assert_array_equal(np.asarray(derivative_in_memory(x)), np.asarray(x))
-    np.testing.assert_array_equal(np.asarray(jax.jit(derivative_in_memory)(x)), np.asarray(x))
-    f = lambda x: jnp.sin(derivative_in_memory(x * x)) * x
-    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
-    exact = np.diag(np.cos(np.asarray(x) ** 2) * 2 * np.asarray(x) ** 2 + np.sin(np.asarray(x) ** 2))
-    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), exact, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), exact, rtol=1e-13)
-    loss = lambda x: jnp.sum(f(x))
-    assert "jaxrt_keep" in str(jax.make_jaxpr(jax.grad(loss))(x))
-    assert "jaxrt_keep" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
-    assert "case" in jax.jit(jax.grad(loss)).lower(x).as_text()  # lowered as a conditional
-    # no tangent, no boundary: a value that nothing differentiates costs nothing
-    g = lambda y, c: derivative_in_memory(jax.lax.stop_gradient(c) * 2.0) + y
-    assert "jaxrt_keep" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
-    # batched both ways round: vmap of grad, and grad of vmap (a conditional on a batched predicate
-    # would become a select with stop_gradient operands, which cannot be transposed)
-    batch = jnp.stack([x, 2 * x])
-    each = np.stack([np.asarray(jax.grad(loss)(b)) for b in batch])
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)), each, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(jax.grad(lambda b: jnp.sum(jax.vmap(loss)(b)))(batch)), each, rtol=1e-13)
-    check_grads(jax.vmap(f), (batch,), order=2, modes=("fwd", "rev"))
-    # edges: zero, a huge value and an empty array stay finite and exact
-    for y in (jnp.zeros(3), jnp.full(3, 1e300), jnp.zeros((0,))):
-        assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: jnp.sum(derivative_in_memory(y)))(y))))
 
 
 def test_refract_with_the_cosine_given_is_refract():

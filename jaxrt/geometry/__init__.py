@@ -14,7 +14,8 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from .._math import V3, as_v3, computed, dot, select, take, where
+from .._math import V3, as_v3, dot, select, take, where
+from .._tricks import computed
 from . import _patch, _plane, _sphere
 from ._patch import Patches
 from ._plane import Planes

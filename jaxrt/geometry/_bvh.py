@@ -39,6 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .._tricks import materialize_by
+
 BINS = 12
 SMALL = 4  # nodes of at most this many patches are halved along their longest axis (SAH buys little)
 PAD = 2.0 ** -18  # relative box padding, ~32 float32 ulps
@@ -326,13 +328,6 @@ def _slab(lo, hi, o, inv, t0, t1):
     return ent, jnp.maximum(ent, t0) <= tf + eps * jnp.abs(tf)
 
 
-def _materialize(x, token):
-    """``x``, computed once. XLA otherwise fuses the box and patch tests into each of their several
-    consumers and repeats them (XLA:CPU drops optimization barriers before fusion, but always
-    materializes a conditional's operands and results; ``token >= 0`` always holds)."""
-    return jax.lax.cond(token >= 0, lambda x: x, lambda x: jax.tree.map(jnp.zeros_like, x), x)
-
-
 def _inverse(d):
     """``1 / d`` with zero components replaced by a huge number of either sign (no inf * 0)."""
     tiny = jnp.finfo(d.dtype).tiny ** 0.5
@@ -399,7 +394,8 @@ def query(bvh: BVH, hit_fn, o, d, tmin, tmax, any_hit: bool = False, lanes: int 
             ek, hk = _slab(cols[k][0:3], cols[k][3:6], oc, ic, tlo, t)
             e.append(ek)
             h.append(hk & proc & (ch[:, k] >= 0))
-        t, i, better, e0, h0, e1, h1 = _materialize((t, i, better, e[0], h[0], e[1], h[1]), st["next"])
+        # computed once: XLA would fuse the box and patch tests into each of their consumers
+        t, i, better, e0, h0, e1, h1 = materialize_by((t, i, better, e[0], h[0], e[1], h[1]), st["next"])
         both = h0 & h1
         pick0 = jnp.where(both, e0 <= e1, h0)
         go = jnp.where(pick0, ch[:, 0], ch[:, 1])
