@@ -161,7 +161,7 @@ def mitsuba_to_1e3(doc, truth, init, lr, max_iter=400):
     import drjit as dr
     import mitsuba as mi
 
-    from jaxrt import mitsuba as jm
+    from jaxrt_tools import mitsuba as jm
 
     mi.set_variant("llvm_ad_rgb")
     true = np.asarray(truth["plastic.rho"])

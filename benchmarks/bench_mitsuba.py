@@ -7,7 +7,7 @@
 Both renderers run in this process on the CPU: ours is ``jaxrt.render`` (float32, the default
 ``wavefront`` branching), Mitsuba's is the ``llvm_ad_rgb`` variant limited to ``--threads``
 threads (it takes every core by default). The scenes are ``jaxrt/scenes/{diffuse,mirror,glass}.json``,
-which Mitsuba can express identically: ``jaxrt/mitsuba.py`` converts each document into a
+which Mitsuba can express identically: ``jaxrt_tools/mitsuba.py`` converts each document into a
 Mitsuba scene that estimates the same image (``direct`` integrator for the diffuse scene, ``path``
 with the depth offset for mirrors and glass in front of a constant background; see its
 docstring and ``tests/test_mitsuba.py``).
@@ -74,7 +74,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxrt  # noqa: E402
-from jaxrt import mitsuba as jm  # noqa: E402
+from jaxrt_tools import mitsuba as jm  # noqa: E402
 
 SCENE_DIR = os.path.join(ROOT, "jaxrt", "scenes")
 # per scene: our spps, Mitsuba's spps (its curve must reach our errors), the reflectances to
@@ -209,7 +209,7 @@ def reference(name, doc, scene, spp: int, calls: int, cache_dir: str, log):
 
 
 class Mitsuba:
-    """Mitsuba 3 (``llvm_ad_rgb``) on our scene documents, through ``jaxrt.mitsuba``."""
+    """Mitsuba 3 (``llvm_ad_rgb``) on our scene documents, through ``jaxrt_tools.mitsuba``."""
 
     def __init__(self, threads: int):
         self.mi = jm._mitsuba("llvm_ad_rgb")

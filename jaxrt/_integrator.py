@@ -46,8 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading
-from ._math import V3, SymbolicZero, dot, normalize, scale, select, take, tangent_zero, uniform_at, where
-from ._tricks import computed, derivative_in_memory, forwarding
+from ._math import V3, SymbolicZero, dot, normalize, select, take, tangent_zero, uniform_at, where
+from ._tricks import computed
 from ._tricks import move as move_tangent
 from ._optics import fresnel_exact, fresnel_schlick, refract
 from .geometry import MISS, SEARCH, closest_hit, occluded, surface
@@ -179,11 +179,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     eta = at.eta
     eta1 = select(inside, eta, 1.0)
     eta2 = select(inside, 1.0, eta)
-    # the derivatives of the cosine and of Fresnel's F computed into memory: in reverse mode, with
-    # ``eta`` differentiated, each component of the rays' origins and directions reran the whole
-    # Fresnel and refraction derivative chain (six fusions of ~570 operations a chunk; measured:
-    # the glass scene's gradient 0.90x the time at spp 4, 0.96x at spp 16, jacfwd 0.90x)
-    cos1 = derivative_in_memory(dot(n, v))
+    cos1 = dot(n, v)
     if plan.uses_fresnel:
         modes = np.array([{"none": 0, "exact": 1, "schlick": 2}[f] for f in plan.fresnel], np.int32)
         mode = take(modes, m)
@@ -193,7 +189,6 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         if "schlick" in plan.fresnel:
             f = select(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
         fres = mode != 0
-        f = derivative_in_memory(f)
     ds, ws, oks = [], [], []
     if plan.mirror:
         w_r = at.rho_r
@@ -453,7 +448,6 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     return radiance, jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
 
-@forwarding  # reverse mode: the chunks' conditionals forward their operands as residuals
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample (:class:`~jaxrt._math.V3` of ``(N0,)``) and the path weight
     dropped by capacity limits.

@@ -16,7 +16,6 @@ from . import _edge
 from ._integrator import BRANCHING, Materials, Plan, Rays, trace
 from ._camera import camera_rays
 from . import _tricks
-from ._tricks import forwarding
 from ._math import V3
 from ._paths import parse_path
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
@@ -195,7 +194,6 @@ def _on_device(scene: Scene, dtype) -> Scene:
     return hit[1]
 
 
-@forwarding  # differentiated: the compiled call's conditionals forward their operands (``_tricks``)
 def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: Optional[int] = None,
            max_depth: Optional[int] = None, sampler: Optional[str] = None, seed: Optional[int] = None,
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,
@@ -311,7 +309,6 @@ def _tiled(scene: Scene, params, seed, plan: Plan, tile: int, progress: Optional
     return image, dropped / (len(starts) * tile)
 
 
-@forwarding
 def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, max_depth: Optional[int] = None,
                  sampler: Optional[str] = None, seed: Optional[int] = None, fresnel: Optional[str] = None,
                  branching: Optional[str] = None, capacity: Optional[float] = None) -> Float[Array, "B H W 3"]:

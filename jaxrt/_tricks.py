@@ -18,19 +18,22 @@ times of the Mitsuba comparison scenes, each trick off in turn, one process; ``d
     value is routed through a ``lax.switch`` whose index is always 1 (a predicate it cannot fold:
     a bitcast behind an optimization barrier; three branches, since a two-way conditional of
     elementwise branches is simplified into a select). Its JVP rule keeps symbolic zeros through
-    ``jax._src.interpreters.ad.jvp_jaxpr``.
+    ``jax._src.interpreters.ad.jvp_jaxpr``. Without it (128x128, spp 4, float32) a forward render
+    takes 2.6x the time on the bundled scene, 2.7x on glass, 3.9x on mirrors; the bundled scene's
+    gradient 1.15x, and the glass scene's gradient compiles in 23 s instead of 18 s.
 ``gather_tangent``
     :func:`move`: the compaction's gather differentiated as a gather in both modes, through two
     linear primitives (``jaxrt_move``, ``jaxrt_unmove``), each the other's transpose; plain JAX
-    transposes the gather into a scatter-add, a serial loop on XLA:CPU.
-``tangent_in_memory``
-    :func:`derivative_in_memory`: a tangent and its cotangent computed into memory (the
-    ``jaxrt_keep`` primitive, a linear identity lowered as a conditional), so the Fresnel and
-    refraction derivative chain is not rerun by every consumer.
-``forward_residuals``
-    :func:`forwarding`: ``lax.cond`` linearized with its operand residuals forwarded, so a scan
-    of chunks does not stack a copy of each chunk's rays for the backward pass (JAX's own rule,
-    ``jax._src.lax.control_flow.conditionals._cond_linearize``, swapped while a render traces).
+    transposes the gather into a scatter-add, a serial loop on XLA:CPU. Without it the glass
+    scene's gradient takes 1.19x the time (mirrors 1.09x, the bundled scene 1.06x).
+
+Two more were measured and removed, each buying less than 10% (128x128, spp 4, gradients of
+the bundled scene, the glass and the mirror scene; ``docs/bench/tricks.md``): the Fresnel
+chain's tangent kept in memory by a custom primitive (``jaxrt_keep``: 1.06x the gradient's time
+without it on the bundled scene over 40 rounds, 1.03-1.04x on glass and mirrors) and
+``lax.cond`` linearized with its operand residuals forwarded (JAX's rule swapped while a render
+traced: 1.00-1.08x). Without them the gradient programs also compile faster (the bundled
+scene's 15-19 s against 19-22 s).
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.custom_derivatives import SymbolicZero
 
-TRICKS = ("fusion_boundary", "gather_tangent", "tangent_in_memory", "forward_residuals")
+TRICKS = ("fusion_boundary", "gather_tangent")
 ENV = "JAXRT_PLAIN"
 
 
@@ -102,10 +105,6 @@ def _available(name: str) -> bool:
         return _jvp_jaxpr() is not None
     if name == "gather_tangent":
         return _permutation_primitives() is not None
-    if name == "tangent_in_memory":
-        return _keep_primitive() is not None
-    if name == "forward_residuals":
-        return _internals() is not None
     raise ValueError(f"unknown trick {name!r}")
 
 
@@ -347,219 +346,3 @@ def move(t, src, slot):
     if not on("gather_tangent"):
         return _move_impl(t, src, slot)  # plain JAX: a gather, transposed into a scatter-add
     return _permutation_primitives()[0].bind(t, src, slot)
-
-
-# --------------------------------------------------------------------------- tangent_in_memory
-
-def _keep_impl(t):
-    """``t`` itself, through a three-way ``lax.switch`` whose index is always 1 (``_always``): the
-    conditional is a fusion boundary, so ``t`` is computed into memory where its consumers read it."""
-    zeros = lambda t: jnp.zeros_like(t)
-    return jax.lax.switch(_always(t).astype(jnp.int32), (zeros, lambda t: t, zeros), t)
-
-
-@functools.cache
-def _keep_primitive():
-    """``jaxrt_keep``: the identity, lowered as :func:`_keep_impl`; linear, its own transpose, and
-    batched as itself on the batched array. A primitive rather than the conditional itself: under
-    ``vmap`` the predicate of a ``lax.switch`` on a batched array is batched, JAX turns the
-    conditional into a select whose operands pass ``stop_gradient``, and that has no transpose."""
-    try:
-        from jax.extend.core import Primitive
-        from jax.interpreters import ad, batching, mlir
-    except ImportError:
-        return None
-
-    prim = Primitive("jaxrt_keep")
-    prim.def_impl(_keep_impl)
-    prim.def_abstract_eval(lambda t: jax.core.ShapedArray(t.shape, t.dtype))
-    mlir.register_lowering(prim, mlir.lower_fun(_keep_impl, multiple_results=False))
-
-    def jvp(primals, tangents):
-        (t,), (dt,) = primals, tangents
-        out = prim.bind(t)
-        if type(dt) is ad.Zero:
-            return out, ad.Zero.from_primal_value(out)
-        return out, prim.bind(ad.instantiate_zeros(dt))
-
-    def transpose(ct, t):
-        if type(ct) is ad.Zero:
-            return [None]
-        return [prim.bind(ad.instantiate_zeros(ct))]
-
-    ad.primitive_jvps[prim] = jvp
-    ad.primitive_transposes[prim] = transpose
-    batching.primitive_batchers[prim] = lambda args, dims: (prim.bind(args[0]), dims[0])
-    return prim
-
-
-def derivative_in_memory(x):
-    """``x`` itself; with ``tangent_in_memory`` on, its derivatives are kept in memory
-    (:func:`_derivative_in_memory`)."""
-    return _derivative_in_memory(x) if on("tangent_in_memory") else x
-
-
-@jax.custom_jvp
-def _derivative_in_memory(x):
-    """``x`` itself, whose tangent (forward mode) and cotangent (reverse mode) are computed into
-    memory here, as :func:`computed` does for values: XLA fuses the derivative's shared chain into
-    each consumer (in reverse mode, into the cotangent of every input it flows to) and runs it
-    again in each. The tangent passes ``jaxrt_keep``, a linear identity lowered as a conditional
-    (a fusion boundary) and transposed into itself, so the cotangent is kept in memory too."""
-    return x
-
-
-def _derivative_in_memory_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    if isinstance(dx, SymbolicZero) or not jnp.size(x):
-        return x, dx
-    return x, _keep_primitive().bind(dx)
-
-
-_derivative_in_memory.defjvp(_derivative_in_memory_jvp, symbolic_zeros=True)
-
-
-# --------------------------------------------------------------------------- forward_residuals
-# Reverse mode through ``lax.cond`` without copying the conditional's operands as residuals.
-#
-# JAX linearizes a ``cond`` (``jax._src.lax.control_flow.conditionals._cond_linearize``) with
-# ``allow_fwds=False``: every primal value the tangent branches need is returned by the primal
-# conditional as a residual output, the operands it was given included. Inside a ``lax.scan``
-# (the integrator's chunks, ``jaxrt._integrator._chunked``) each such output is a new array per
-# iteration, which the scan stacks: a copy of each chunk's rays (written, then sliced back in the
-# backward pass), though the scan already holds them as its inputs and forwards residuals that are
-# its inputs (``allow_fwds`` for consts and ``xs``).
-#
-# :func:`forwarding_operands` swaps in a rule that linearizes each branch with ``allow_fwds`` on
-# its operands: a residual that is one of the conditional's own operands is passed to the tangent
-# conditional as that operand, not routed through the primal one, so an enclosing scan forwards
-# it too. The values and derivatives are the same, to the bit (``tests/test_linearize.py``).
-# Measured on the bundled glass scene (256x256, spp 4; one process, both programs, calls
-# interleaved, 14 rounds): ``value_and_grad`` takes 0.89x the time w.r.t. the reflectances,
-# 0.955x with ``eta`` too; mirrors 0.97x.
-#
-# The swap lasts while the integrator traces (JAX looks the rule up when a conditional, or the
-# scan around it, is linearized), so only jaxrt's own conditionals use it; where JAX's internals
-# differ from what the rule was written against (a different JAX), nothing is swapped.
-
-
-
-
-def _internals():
-    """JAX's pieces the rule uses, or ``None`` where they are not as expected."""
-    try:
-        import inspect
-
-        from jax._src import core, util
-        from jax._src import linear_util as lu
-        from jax._src.interpreters import ad
-        from jax._src.interpreters import partial_eval as pe
-        from jax._src.lax.control_flow import conditionals as C
-
-        ad.primitive_linearizations[C.cond_p]
-        if "allow_fwds" not in inspect.signature(ad.linearize_jaxpr).parameters:
-            return None
-        for name in ("_merge_branch_residuals", "_join_cond_outputs", "_join_cond_pe_staged_jaxpr_inputs"):
-            getattr(C, name)
-        return core, util, lu, ad, pe, C
-    except (ImportError, AttributeError, KeyError, TypeError, ValueError):
-        return None
-
-
-def _rule(jax_rule, internals):
-    core, util, lu, ad, pe, C = internals
-
-    def linearize(is_vjp, nzs, *primals_in, branches, **params):
-        idx_nz, *nzs = nzs
-        ops = primals_in[1:]
-        if idx_nz:
-            return jax_rule(is_vjp, [idx_nz, *nzs], *primals_in, branches=branches, **params)
-        nzs_out = [ad.linearize_jaxpr(j, nzs, allow_fwds=False, is_vjp=is_vjp)[2] for j in branches]
-        nzs_out = [any(z) for z in zip(*nzs_out)]
-        lin = []
-        for j in branches:
-            allow = [False] * len(j.consts) + [True] * len(j.jaxpr.invars)  # operands, not consts
-            pj, nres, _, fwds, tj = ad.linearize_jaxpr(j, nzs, instantiate=nzs_out, allow_fwds=allow, is_vjp=is_vjp)
-            lin.append((pj, nres, [None if f is None else f - len(j.consts) for f in fwds], tj))
-        fwd_ops = sorted({f for *_, fwds, _ in lin for f in fwds if f is not None})
-        if not fwd_ops:
-            return jax_rule(is_vjp, [idx_nz, *nzs], *primals_in, branches=branches, **params)
-        slot = {f: k for k, f in enumerate(fwd_ops)}
-        fwd_avals = [core.typeof(ops[f]) for f in fwd_ops]
-        primal_jaxprs, tangent_jaxprs, branch_res_avals = [], [], []
-        for pj, nres, fwds, tj in lin:
-            res_avals = pj.out_avals[len(pj.out_avals) - nres:]
-            tan_avals = tj.in_avals[len(fwds):]
-
-            def tangent(*args, tj=tj, fwds=fwds, nres=nres):
-                res, fwd, tans = util.split_list(args, [nres, len(fwd_ops)])
-                res = iter(res)
-                full = [fwd[slot[f]] if f is not None else next(res) for f in fwds]
-                return core.eval_jaxpr(tj.jaxpr, tj.consts, *full, *tans)
-
-            avals = [*res_avals, *fwd_avals, *tan_avals]
-            fun = lu.wrap_init(tangent, debug_info=tj.jaxpr.debug_info.with_unknown_names())
-            jaxpr, _, consts = pe.trace_to_jaxpr_dynamic(fun, avals)
-            primal_jaxprs.append(pj)
-            tangent_jaxprs.append(pe.close_jaxpr(pe.convert_constvars_jaxpr(jaxpr)) if consts else
-                                  core.ClosedJaxpr(jaxpr, ()))
-            branch_res_avals.append(res_avals)
-            if consts:  # the traced tangent closed over values: not expected; let JAX do it
-                return jax_rule(is_vjp, [idx_nz, *nzs], *primals_in, branches=branches, **params)
-        all_res_avals, res_per_branch = C._merge_branch_residuals(branch_res_avals)
-        primal_jaxprs = C._join_cond_outputs(primal_jaxprs, all_res_avals, res_per_branch, len(nzs_out))
-        tangent_jaxprs = C._join_cond_pe_staged_jaxpr_inputs(tangent_jaxprs, all_res_avals, res_per_branch)
-        tangent_avals_out = [a.to_tangent_aval() for a in branches[0].out_avals]
-        out = C.cond_p.bind(*primals_in, branches=tuple(primal_jaxprs), **params)
-        primals, res = util.split_list(out, [len(nzs_out)])
-
-        def tangent_fun(res, *tangents_in):
-            idx, *rest = res
-            res, fwd = util.split_list(rest, [len(rest) - len(fwd_ops)])
-            nz = [t for t in tangents_in if not isinstance(t, ad.Zero)]
-            outs = iter(C.cond_p.bind(idx, *res, *fwd, *nz, branches=tuple(tangent_jaxprs), **params))
-            return [next(outs) if z else ad.Zero(a) for a, z in zip(tangent_avals_out, nzs_out)]
-
-        return primals, nzs_out, [primals_in[0], *res, *(ops[f] for f in fwd_ops)], tangent_fun
-
-    return linearize
-
-
-_active = [0, None]  # nesting depth, JAX's rule while swapped
-
-
-@contextlib.contextmanager
-def forwarding_operands():
-    """While active, ``lax.cond`` is linearized with its operand residuals forwarded (module
-    docstring). Re-entrant; a no-op where JAX's internals are not the expected ones. Either rule
-    gives the same program's values and derivatives, so tracing in another thread at the same
-    time is still correct (it may get either rule)."""
-    internals = _internals() if on("forward_residuals") else None
-    if internals is None:
-        yield False
-        return
-    ad, C = internals[3], internals[5]
-    with _lock:
-        if _active[0] == 0:
-            _active[1] = ad.primitive_linearizations[C.cond_p]
-            ad.primitive_linearizations[C.cond_p] = _rule(_active[1], internals)
-        _active[0] += 1
-    try:
-        yield True
-    finally:
-        with _lock:
-            _active[0] -= 1
-            if _active[0] == 0:
-                ad.primitive_linearizations[C.cond_p] = _active[1]
-                _active[1] = None
-
-
-def forwarding(fn):
-    """``fn`` traced under :func:`forwarding_operands`."""
-
-    @functools.wraps(fn)
-    def traced(*args, **kwargs):
-        with forwarding_operands():
-            return fn(*args, **kwargs)
-
-    return traced

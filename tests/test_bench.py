@@ -1,4 +1,4 @@
-"""``jaxrt bench`` on a tiny scene (12x9, through ``jaxrt.cli.main``): it runs, its table has a row
+"""``jaxrt bench`` on a tiny scene (12x9, through ``jaxrt_tools.cli.main``): it runs, its table has a row
 for every knob and setting, it writes ``bench.md``, ``bench.csv`` and ``pareto.png``, and the
 errors shrink as spp and max_depth grow (the scene has a mirror, glass and a reflective floor, so
 deeper recursion adds light)."""
@@ -11,7 +11,7 @@ import math
 
 import pytest
 
-from jaxrt.cli import main
+from jaxrt_tools.cli import main
 
 pytestmark = pytest.mark.slow  # the bench compiles every knob's programs, and a fit sweep (5 min)
 
@@ -138,7 +138,7 @@ def test_bench_fits_with_cheaper_settings_and_runs_mitsuba(slow_bench):
     """The fit knob recovers the floor's rho and the glass's eta from the reference with each
     cheaper setting and reports how far off they are; the mitsuba knob renders the same scene with
     Mitsuba 3 and measures its error against the same reference."""
-    from jaxrt import mitsuba
+    from jaxrt_tools import mitsuba
 
     code, stdout, out = slow_bench
     assert code == 0

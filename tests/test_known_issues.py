@@ -6,10 +6,9 @@ import subprocess
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-import jaxrt
+import jaxrt  # noqa: F401  first, as a user would: its work-arounds set XLA_FLAGS
 from jaxrt import _compat
 
 CHECK = """

@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 from jaxrt._camera import camera_rays, offsets
 from jaxrt._math import (TAKE_SELECT_MAX, V3, as_v3, cross, dot, normalize, rows, scale, select, take, tangent_zero,

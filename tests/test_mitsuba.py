@@ -1,10 +1,10 @@
-"""Agreement of ``jaxrt.render`` with Mitsuba 3 (through ``jaxrt.mitsuba``) on small scenes.
+"""Agreement of ``jaxrt.render`` with Mitsuba 3 (through ``jaxrt_tools.mitsuba``) on small scenes.
 
 Each test renders one scene with both renderers, with the same pixel sample positions on both
 sides, and bounds the difference with a tolerance explained where it is set.  Every test prints
 (``pytest -s``) and records (``record_property``, visible in JUnit XML) its largest difference.
 
-Mitsuba computes our quantity as ``jaxrt/mitsuba.py`` describes: one pass per light, a
+Mitsuba computes our quantity as ``jaxrt_tools/mitsuba.py`` describes: one pass per light, a
 background pass with every diffuse ``rho`` set to 0, the ``direct`` integrator for diffuse-only
 scenes and the ``path`` integrator (depth offset +2 with diffuse materials, +1 without) for
 mirrors and glass.  Deterministic scenes use the ``scalar_rgb`` variant (for these tiny images
@@ -21,7 +21,7 @@ import pytest
 
 pytest.importorskip("mitsuba")
 import jaxrt  # noqa: E402
-from jaxrt import mitsuba as jm  # noqa: E402
+from jaxrt_tools import mitsuba as jm  # noqa: E402
 
 # Dr.Jit with an older libLLVM (Debian's 15) sets llvm_ad_rgb but aborts the whole process in
 # its first kernel, so that variant is used only with the libLLVM 19 the bridge points it at.

@@ -1,4 +1,4 @@
-"""Tests of the Mitsuba bridge (jaxrt/mitsuba.py) against closed forms and a numpy ray
+"""Tests of the Mitsuba bridge (jaxrt_tools/mitsuba.py) against closed forms and a numpy ray
 caster of the format's pinhole camera.  They do not need our renderer.  scalar_rgb only,
 tiny images."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("mitsuba")
-from jaxrt import mitsuba as jm  # noqa: E402
+from jaxrt_tools import mitsuba as jm  # noqa: E402
 
 VARIANT = "scalar_rgb"
 pytestmark = pytest.mark.skipif(not jm.available(VARIANT), reason="mitsuba scalar_rgb unavailable")

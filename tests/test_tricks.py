@@ -1,5 +1,5 @@
 """``jaxrt._tricks``: each trick is its plain counterpart in value and in both derivatives, does
-what it is for (a fusion boundary, a gather in both modes, forwarded residuals), and can be
+what it is for (a fusion boundary, a gather in both modes), and can be
 switched off: ``JAXRT_PLAIN`` and :func:`jaxrt.plain` give programs free of them, whose images and
 gradients of the bundled scene and a glass scene equal the tricked ones to rounding."""
 
@@ -20,12 +20,11 @@ from jax.test_util import check_grads
 import jaxrt
 from jaxrt import _tricks as T
 from jaxrt._math import V3
-from jaxrt._tricks import computed, derivative_in_memory, materialize, move
+from jaxrt._tricks import computed, materialize, move
 
 RNG = np.random.default_rng(7)
 A = RNG.normal(size=(50, 3))
 S = RNG.uniform(0.5, 2.0, size=50)
-needs_forwarding = pytest.mark.skipif(T._internals() is None, reason="this JAX's cond internals differ: the rule is off")
 
 
 def test_materialize_is_the_identity_in_value_and_in_both_derivatives():
@@ -116,126 +115,13 @@ def test_move_is_the_compaction_gather_and_stays_a_gather_in_both_modes():
     assert "scatter" not in hlo
 
 
-def test_derivative_in_memory_is_the_identity_whose_derivatives_pass_a_conditional():
-    """``derivative_in_memory``: the value itself; derivatives in both modes against differences
-    (order 2) and exact Jacobians; the tangent and, transposed, the cotangent pass through a
-    conditional (the fusion boundary), a symbolic-zero tangent passes through as none; under
-    ``vmap`` (a batched predicate: a select, same values) and ``jit``."""
-    x = jnp.asarray([0.5, -1.0, 2.0], jnp.float64)
-    np.testing.assert_array_equal(np.asarray(derivative_in_memory(x)), np.asarray(x))
-    np.testing.assert_array_equal(np.asarray(jax.jit(derivative_in_memory)(x)), np.asarray(x))
-    f = lambda x: jnp.sin(derivative_in_memory(x * x)) * x
-    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
-    exact = np.diag(np.cos(np.asarray(x) ** 2) * 2 * np.asarray(x) ** 2 + np.sin(np.asarray(x) ** 2))
-    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), exact, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), exact, rtol=1e-13)
-    loss = lambda x: jnp.sum(f(x))
-    assert "jaxrt_keep" in str(jax.make_jaxpr(jax.grad(loss))(x))
-    assert "jaxrt_keep" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
-    assert "case" in jax.jit(jax.grad(loss)).lower(x).as_text()  # lowered as a conditional
-    # no tangent, no boundary: a value that nothing differentiates costs nothing
-    g = lambda y, c: derivative_in_memory(jax.lax.stop_gradient(c) * 2.0) + y
-    assert "jaxrt_keep" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
-    # batched both ways round: vmap of grad, and grad of vmap (a conditional on a batched predicate
-    # would become a select with stop_gradient operands, which cannot be transposed)
-    batch = jnp.stack([x, 2 * x])
-    each = np.stack([np.asarray(jax.grad(loss)(b)) for b in batch])
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)), each, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(jax.grad(lambda b: jnp.sum(jax.vmap(loss)(b)))(batch)), each, rtol=1e-13)
-    check_grads(jax.vmap(f), (batch,), order=2, modes=("fwd", "rev"))
-    # edges: zero, a huge value and an empty array stay finite and exact
-    for y in (jnp.zeros(3), jnp.full(3, 1e300), jnp.zeros((0,))):
-        assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: jnp.sum(derivative_in_memory(y)))(y))))
-
-
-def chunks(p, xs):
-    """A scan over chunks whose live ones (positive sum) run a nonlinear branch of the
-    operands and the parameters, the others a cheap one, as ``jaxrt._integrator._chunked`` does."""
-
-    def live(acc, x, p):
-        y = jnp.sin(x * p[0]) * jnp.exp(-x * p[1]) + x * x * p[2]
-        return acc + jnp.sum(y * y), y * p[0]
-
-    def skip(acc, x, p):
-        return acc, jnp.zeros_like(x)
-
-    def step(acc, x):
-        return jax.lax.cond(jnp.sum(x) > 0, live, skip, acc, x, p)
-
-    acc, ys = jax.lax.scan(step, jnp.zeros((), xs.dtype), xs)
-    return acc + jnp.sum(ys * ys)
-
-
-P = jnp.asarray([1.3, 0.4, -0.7])
-XS = jnp.asarray(np.random.default_rng(0).normal(size=(6, 5)) + np.array([1, -3, 1, 1, -3, 1])[:, None])
-
-
-def with_rule(fn, on):
-    if not on:
-        return fn()
-    with T.forwarding_operands():
-        return fn()
-
-
-@needs_forwarding
-def test_the_same_values_and_gradients_to_the_bit():
-    for f in (jax.value_and_grad(chunks), jax.value_and_grad(chunks, argnums=1), jax.jacrev(chunks)):
-        a = with_rule(lambda: jax.jit(f)(P, XS), False)
-        b = with_rule(lambda: jax.jit(f)(P, XS), True)
-        for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
-
-
-@needs_forwarding
-def test_an_enclosing_scan_stacks_fewer_residuals():
-    """The conditional's operands (each chunk, the parameters) are forwarded, not returned by
-    the primal conditional: the scan stacks fewer arrays for the backward pass."""
-
-    def stacked(on):
-        jaxpr = with_rule(lambda: jax.make_jaxpr(jax.grad(chunks))(P, XS), on)
-        scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
-        primal = scans[0]  # the forward scan: its stacked outputs are the residuals (and ys)
-        return sum(1 for v in primal.outvars if v.aval.ndim and v.aval.shape[0] == XS.shape[0])
-
-    assert stacked(True) < stacked(False)
-
-
-@needs_forwarding
-def test_gradients_in_both_modes_to_second_order_under_the_rule():
-    with T.forwarding_operands():
-        check_grads(chunks, (P, XS), order=2, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
-        batched = lambda p, xs: jnp.sum(jax.vmap(chunks, in_axes=(None, 0))(p, jnp.stack([xs, -xs, 2 * xs])))
-        check_grads(batched, (P, XS), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
-        g = jax.vmap(jax.grad(chunks), in_axes=(0, None))(jnp.stack([P, 2 * P]), XS)
-    want = jax.vmap(jax.grad(chunks), in_axes=(0, None))(jnp.stack([P, 2 * P]), XS)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-12)
-
-
-@needs_forwarding
-def test_the_rule_is_swapped_only_while_active_and_nests():
-    from jax._src.interpreters import ad
-    from jax._src.lax.control_flow import conditionals as C
-
-    jax_rule = ad.primitive_linearizations[C.cond_p]
-    with T.forwarding_operands() as on:
-        assert on and ad.primitive_linearizations[C.cond_p] is not jax_rule
-        with T.forwarding_operands():
-            inner = ad.primitive_linearizations[C.cond_p]
-        assert ad.primitive_linearizations[C.cond_p] is inner
-    assert ad.primitive_linearizations[C.cond_p] is jax_rule
-    with pytest.raises(ZeroDivisionError):
-        with T.forwarding_operands():
-            1 / 0
-    assert ad.primitive_linearizations[C.cond_p] is jax_rule
-
-
 def test_the_switch_reads_the_environment_and_names_what_it_does_not_know():
     code = ("import jaxrt, jaxrt._tricks as T; print(','.join(T.active()) or '-')")
     run = lambda value: subprocess.run([sys.executable, "-c", code], env={**os.environ, "JAXRT_PLAIN": value},
                                        capture_output=True, text=True)
     assert run("1").stdout.strip() == "-"
     assert run("0").stdout.strip() == ",".join(T.TRICKS)
-    assert run("gather_tangent, forward_residuals").stdout.strip() == "fusion_boundary,tangent_in_memory"
+    assert run("gather_tangent ").stdout.strip() == "fusion_boundary"
     bad = run("fusion_boundary,fast")
     assert bad.returncode != 0 and "JAXRT_PLAIN" in bad.stderr and "'fast'" in bad.stderr
     with pytest.raises(ValueError, match="unknown trick"):
@@ -246,9 +132,9 @@ def test_the_switch_reads_the_environment_and_names_what_it_does_not_know():
 def test_plain_turns_every_trick_off_for_the_programs_traced_inside_and_nests():
     x = jnp.asarray(S)
     src, slot = jnp.asarray([0, 2, 3, 0]), jnp.asarray([0, 4, 1, 2])
-    f = lambda x: jnp.sum(computed(jnp.sin, x)) + jnp.sum(derivative_in_memory(x * x)) + jnp.sum(move(x[:4], src, slot))
+    f = lambda x: jnp.sum(computed(jnp.sin, x)) + jnp.sum(materialize(x * x)) + jnp.sum(move(x[:4], src, slot))
     tricked = str(jax.make_jaxpr(jax.grad(f))(x))
-    assert "jaxrt_unmove" in tricked and "jaxrt_keep" in tricked and "cond" in tricked
+    assert "jaxrt_unmove" in tricked and "cond" in tricked
     with jaxrt.plain():
         assert T.active() == ()
         text = str(jax.make_jaxpr(jax.grad(f))(x))

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import jax
 import numpy as np
 
-from ._render import render
+from jaxrt import render
 
 
 @dataclass
@@ -123,12 +123,12 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
     if "specialization" in sweeps:
         # the program the scene needs against the general one (every term kept, as when every
         # parameter is being differentiated): what "a scene pays only for what it uses" saves
-        from ._render import parameters
+        from jaxrt import parameters
 
         run("program", "specialized (scene's terms)")
         run("program", "general (every term)", params=parameters(scene))
     if "accel" in sweeps and scene.geometry.patches is not None:
-        from .geometry import _embree
+        from jaxrt.geometry import _embree
 
         for route in ("bvh", "embree", "brute"):
             if route == "embree" and not _embree.available():
@@ -229,7 +229,7 @@ def _mitsuba_rows(doc, base_dir, ref, spps, depth, repeats, progress) -> list[Ro
 
 def write(rows: list[Row], out_dir: str, title: str = "") -> dict[str, str]:
     """Write ``bench.md``, ``bench.csv`` and ``pareto.png`` into ``out_dir``; return their paths."""
-    from .io import atomic_write
+    from jaxrt.io import atomic_write
 
     os.makedirs(out_dir, exist_ok=True)
     paths = {k: os.path.join(out_dir, f) for k, f in (("md", "bench.md"), ("csv", "bench.csv"), ("png", "pareto.png"))}

@@ -92,7 +92,7 @@ import tempfile
 
 import numpy as np
 
-from .io import atomic_write
+from jaxrt.io import atomic_write
 
 LIBLLVM19 = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"
 PLANE_MIN_HALF_SIZE, PLANE_MAX_HALF_SIZE = 10.0, 1e3  # times the scene size, see _plane_half_size
