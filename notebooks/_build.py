@@ -549,7 +549,7 @@ else:         # most knobs once: about 10 programs, a couple of minutes (branchi
 args = ["bench", "default", "--size", f"{W}x{H}", "--out", out] + knobs
 print("jaxrt " + " ".join(shlex.quote(a) for a in args))
 t0 = time.perf_counter()
-run = subprocess.run([sys.executable, "-m", "jaxrt.cli"] + args, capture_output=True, text=True)
+run = subprocess.run([sys.executable, "-m", "jaxrt_tools.cli"] + args, capture_output=True, text=True)
 print(run.stdout[-4000:], run.stderr[-2000:] if run.returncode else "")
 assert run.returncode == 0, run.stderr
 print(f"bench took {time.perf_counter() - t0:.0f} s")

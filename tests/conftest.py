@@ -5,18 +5,10 @@ import os
 import shutil
 import tempfile
 
-# Tests check values, not speed: XLA compiles their programs with LLVM's optimization level 0
-# (XLA's own HLO passes, fusion included, are unchanged: the same programs, less machine-code
-# optimization), which takes about a third less compile time on this compile-bound suite.
-# Set before JAX starts its backend; inherited by every subprocess a test starts.
-# ``JAXRT_TEST_XLA_OPT=1`` compiles as users do.
-if os.environ.get("JAXRT_TEST_XLA_OPT") != "1" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+import jax
+import pytest
 
-import jax  # noqa: E402
-import pytest  # noqa: E402
-
-import jaxrt  # noqa: F401,E402  first: its known-issue work-arounds set XLA_FLAGS before JAX's backend starts
+import jaxrt  # noqa: F401  first: its known-issue work-arounds set XLA_FLAGS before JAX's backend starts
 
 jax.config.update("jax_enable_x64", True)
 
