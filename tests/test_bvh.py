@@ -351,3 +351,39 @@ def test_closest_hit_packs_kind_index_and_far_root_into_one_integer():
     f = jnp.asarray([False, True, False, False, True])
     for a, b in zip(_unpack(_pack(k, i, f)), (k, i, f)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_every_kind_implements_the_interface_and_the_dispatcher_loops_over_them():
+    """Each kind's file defines its ``KIND`` (search, blocks, probe, rebuild); every field of
+    ``Geometry`` is one kind, in the search order; ``nearest`` keeps the lower index on ties, as
+    ``argmin``; a probe ray meets its primitive head-on (the rebuild's distance is finite, the
+    normal faces the ray)."""
+    import dataclasses
+
+    from jaxrt.geometry import KIND_ORDER, KINDS, Geometry, _kind
+
+    fields = [f.name for f in dataclasses.fields(Geometry)]
+    assert [k.field for k in KIND_ORDER] == fields and len(KINDS) == len(KIND_ORDER) + 1
+    assert all(callable(getattr(k, name)) for k in KIND_ORDER for name in ("search", "blocks", "probe", "rebuild"))
+    ts = [jnp.asarray([3.0, 1.0, jnp.inf]), jnp.asarray([2.0, 1.0, jnp.inf]), jnp.asarray([2.0, 0.5, jnp.inf])]
+    t, idx, tag = _kind.nearest((tk, jnp.full(3, k)) for k, tk in enumerate(ts))
+    np.testing.assert_array_equal(np.asarray(idx), np.argmin(np.stack(ts), axis=0))
+    np.testing.assert_array_equal(np.asarray(t), [2.0, 0.5, np.inf])
+    np.testing.assert_array_equal(np.asarray(tag), np.asarray(idx))
+    scene = jaxrt.scene_from_dict({
+        "format": 1, "camera": {"eye": [0, -4, 1], "look_at": [0, 0, 0.5], "up": [0, 0, 1], "fov": 40, "width": 4, "height": 3},
+        "materials": {"m": {"rho": 0.5}},
+        "shapes": [{"type": "sphere", "center": [0, 0, 0.5], "radius": 0.5, "material": "m"},
+                   {"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "m"},
+                   {"type": "triangle", "vertices": [[1, 0, 0], [2, 0, 0], [1, 1, 0.5]], "material": "m"}]})
+    geom = scene.geometry
+    for k in KIND_ORDER:
+        arrays = getattr(geom, k.field)
+        i = jnp.zeros((2,), jnp.int32)
+        o, d = k.probe(arrays, i)
+        t, ng, _ = k.rebuild(arrays, i, jnp.zeros((2,), bool), o, d)
+        assert np.all(np.isfinite(np.asarray(t))) and np.all(np.asarray(t) > 0), k.field
+        assert np.all(np.asarray(jaxrt._math.dot(ng, d)) < 0), k.field
+        th, ih, _ = k.search(arrays, o, d, 1e-6, "brute")
+        np.testing.assert_allclose(np.asarray(th), np.asarray(t), rtol=1e-12)
+        assert np.asarray(k.blocks(arrays, o, d, 1e-6, 2.0 * np.asarray(t), "brute")).all()

@@ -14,15 +14,17 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int
 
-from .._math import V3, as_v3, dot, select, take, where
+from .._math import V3, as_v3, select, take, where
 from .._tricks import computed
 from . import _patch, _plane, _sphere
 from ._patch import Patches
 from ._plane import Planes
 from ._sphere import Spheres
 
-MISS, SPHERE, PLANE, PATCH = 0, 1, 2, 3
-KINDS = (MISS, SPHERE, PLANE, PATCH)  # a new kind: add it here, and the search result's packing makes room
+KIND_ORDER = (_sphere.KIND, _plane.KIND, _patch.KIND)  # searched in this order (ties keep the first)
+MISS = 0  # a kind's code is its position in KIND_ORDER plus one
+SPHERE, PLANE, PATCH = (KIND_ORDER.index(k) + 1 for k in (_sphere.KIND, _plane.KIND, _patch.KIND))
+KINDS = tuple(range(len(KIND_ORDER) + 1))  # MISS and every kind; a new kind in KIND_ORDER makes room below
 KIND_BITS = max(1, (len(KINDS) - 1).bit_length())  # the low bits of a packed search result (_pack)
 FAR_BIT = 1 << KIND_BITS  # the next bit: the sphere's far root
 INDEX_SHIFT = KIND_BITS + 1  # the index above them
@@ -91,6 +93,14 @@ def _full(o: V3, d: V3):
     return full(o), d if d.shape == shape else full(d)
 
 
+def _present(geom: Geometry):
+    """``(code, kind, arrays)`` of each kind the scene has, in :data:`KIND_ORDER`."""
+    for code, kind in enumerate(KIND_ORDER, 1):
+        arrays = getattr(geom, kind.field)
+        if arrays is not None:
+            yield code, kind, arrays
+
+
 def _closest(geom: Geometry, o: V3, d: V3, tmin, accel: str):
     o, d = _full(o, d)
     n = o.shape[0]
@@ -98,20 +108,12 @@ def _closest(geom: Geometry, o: V3, d: V3, tmin, accel: str):
     kind = jnp.full((n,), MISS, jnp.int32)
     index = jnp.zeros((n,), jnp.int32)
     far = jnp.zeros((n,), bool)
-    if geom.spheres is not None:
-        ts, i, f = _sphere.search(geom.spheres, o, d, tmin)
-        better = ts < t
-        t, kind = select(better, ts, t), select(better, SPHERE, kind)
-        index, far = select(better, i, index), select(better, f, far)
-    if geom.planes is not None:
-        tp, i = _plane.search(geom.planes, o, d, tmin)
-        better = tp < t
-        t, kind, index = select(better, tp, t), select(better, PLANE, kind), select(better, i, index)
-    if geom.patches is not None:
-        tt, i = _patch.search(geom.patches, o, d, tmin, accel)
-        better = tt < t
-        t, kind, index = select(better, tt, t), select(better, PATCH, kind), select(better, i, index)
-    return kind, index.astype(jnp.int32), far & (kind == SPHERE)
+    for code, k, arrays in _present(geom):
+        tk, i, f = k.search(arrays, o, d, tmin, accel)
+        better = tk < t  # ties keep the kind searched first
+        t, kind, index = select(better, tk, t), select(better, code, kind), select(better, i, index)
+        far = select(better, f, far) if f is not None else far & ~better
+    return kind, index.astype(jnp.int32), far
 
 
 def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Array, " N"]:
@@ -127,18 +129,9 @@ def occluded(geom: Geometry, o, d, tmin, tmax, accel: str = "brute") -> Bool[Arr
 
 def _blocked(geom: Geometry, o: V3, d: V3, tmin, tmax, accel: str):
     blocked = jnp.zeros(o.shape[:1], bool)
-    if geom.spheres is not None:
-        blocked = blocked | _sphere.blocks(geom.spheres, o, d, tmin, tmax)
-    if geom.planes is not None:
-        blocked = blocked | _plane.blocks(geom.planes, o, d, tmin, tmax)
-    if geom.patches is not None:
-        blocked = blocked | _patch.occluded(geom.patches, o, d, tmin, tmax, accel)
+    for _, k, arrays in _present(geom):
+        blocked = blocked | k.blocks(arrays, o, d, tmin, tmax, accel)
     return blocked
-
-
-def _probe(x, n):
-    """A ray that meets the surface point ``x`` with normal ``n`` head-on at t = 1."""
-    return x + n, -n
 
 
 def surface(geom: Geometry, hit: Hit, o, d) -> Surface:
@@ -170,30 +163,12 @@ def _surface(geom: Geometry, hit: Hit, o: V3, d: V3) -> Surface:
         else:
             t, ng, ns, mat = select(sel, tk, t), where(sel, gk, ng), where(sel, sk, ns), select(sel, mk, mat)
 
-    if geom.spheres is not None:
-        sp = geom.spheres
-        sel = hit.kind == SPHERE
+    for code, k, arrays in _present(geom):
+        sel = hit.kind == code
         i = select(sel, hit.index, 0)
-        c, r = take(V3.of(sp.center), i), take(sp.radius, i)
-        zero = jnp.zeros_like(r)
-        oo, dd = pick(sel, o, d, c + V3(zero, zero, 2.0 * r), V3(zero, zero, zero - 1.0))
-        tk, nk = _sphere.rebuild(sp, i, hit.far & sel, oo, dd)
-        put(sel, tk, nk, nk, take(sp.material, i))
-    if geom.planes is not None:
-        pl = geom.planes
-        sel = hit.kind == PLANE
-        i = select(sel, hit.index, 0)
-        oo, dd = pick(sel, o, d, *_probe(take(V3.of(pl.point), i), take(V3.of(pl.normal), i)))
-        tk, nk = _plane.rebuild(pl, i, oo, dd)
-        put(sel, tk, nk, nk, take(pl.material, i))
-    if geom.patches is not None:
-        pa = geom.patches
-        sel = hit.kind == PATCH
-        i = select(sel, hit.index, 0)
-        centroid = take(V3.of(pa.v0 + (pa.e1 + pa.e2) / 3.0), i)  # per patch, then gathered per ray
-        oo, dd = pick(sel, o, d, *_probe(centroid, take(V3.of(pa.normals[:, 0]), i)))
-        tk, gk, sk = _patch.rebuild(pa, i, oo, dd)
-        put(sel, tk, gk, sk, take(pa.material, i))
+        oo, dd = pick(sel, o, d, *k.probe(arrays, i))
+        tk, gk, sk = k.rebuild(arrays, i, hit.far & sel, oo, dd)
+        put(sel, tk, gk, sk, take(arrays.material, i))
     x = o + d * t
     return Surface(t, x, ng, ns, mat)
 

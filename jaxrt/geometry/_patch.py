@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._math import V3, as_v3, cross, dot, normalize, rows, safe_div, select, take, where
+from ._kind import Kind, nearest
 from . import _bvh, _embree
 from ._sphere import UNROLL
 
@@ -116,6 +117,8 @@ def _mt(v0, e1, e2, o, d):
 def _xyz(a):
     if isinstance(a, V3):
         return a.x, a.y, a.z
+    if isinstance(a, (tuple, list)):  # components already
+        return a
     return a[..., 0], a[..., 1], a[..., 2]
 
 
@@ -162,14 +165,7 @@ def _brute(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     """Brute force nearest hit ``(t, index)`` with ``t > tmin``; ``t = inf`` for a miss."""
     n = patches.count
     if n <= UNROLL:
-        t, idx = None, None
-        for k, tk in enumerate(_each(patches, o, d, tmin)):
-            if t is None:
-                t, idx = tk, jnp.zeros(tk.shape, jnp.int32)
-                continue
-            better = tk < t
-            t, idx = select(better, tk, t), select(better, k, idx)
-        return t, idx
+        return nearest((tk,) for tk in _each(patches, o, d, tmin))
     if n <= BLOCK:
         return _search_block(patches.v0, patches.e1, patches.e2, patches.quad, o, d, tmin)
     nb = -(-n // BLOCK)
@@ -196,20 +192,12 @@ def _brute(patches: Patches, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
 
 
 def _hit_columns(quads: bool):
-    """Moller-Trumbore on component arrays (the BVH's patch columns), as in :func:`_mt`:
+    """Moller-Trumbore (:func:`_mt`) on component arrays (the BVH's patch columns):
     ``t`` where the patch is hit beyond ``tmin``, ``inf`` elsewhere."""
 
     def hit(c, o, d, tmin):
-        (vx, vy, vz), (ax, ay, az), (bx, by, bz), q = c[0:3], c[3:6], c[6:9], c[9]
-        (ox, oy, oz), (dx, dy, dz) = o, d
-        px, py, pz = dy * bz - dz * by, dz * bx - dx * bz, dx * by - dy * bx  # d x e2
-        det = ax * px + ay * py + az * pz
-        inv = safe_div(1.0, det)
-        tx, ty, tz = ox - vx, oy - vy, oz - vz
-        u = (tx * px + ty * py + tz * pz) * inv
-        qx, qy, qz = ty * az - tz * ay, tz * ax - tx * az, tx * ay - ty * ax  # tvec x e1
-        v = (dx * qx + dy * qy + dz * qz) * inv
-        t = (bx * qx + by * qy + bz * qz) * inv
+        (ax, ay, az), (bx, by, bz), q = c[3:6], c[6:9], c[9]
+        t, u, v, det = _mt(tuple(c[0:3]), (ax, ay, az), (bx, by, bz), tuple(o), tuple(d))
         inside = _inside(u, v, q > 0.5) if quads else (u >= 0) & (v >= 0) & (u + v <= 1)
         crosses = _crosses(det, ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz)
         return select(crosses & inside & (t > tmin), t, jnp.inf)
@@ -314,3 +302,18 @@ def rebuild(patches: Patches, idx: Int[Array, " N"], o, d):
     ns = normalize(n0 * (1.0 - u - v) + n1 * u + n2 * v)
     ns = where(dot(ns, ns) > 0, ns, ng)
     return t, (ng.stack() if arrays else ng), (ns.stack() if arrays else ns)
+
+
+def probe(patches: Patches, idx):
+    """A ray that meets patch ``idx`` head-on at t = 1, at its centroid."""
+    x = take(V3.of(patches.v0 + (patches.e1 + patches.e2) / 3.0), idx)  # per patch, then gathered per ray
+    n = take(V3.of(patches.normals[:, 0]), idx)
+    return x + n, -n
+
+
+def _search(patches, o, d, tmin, accel):
+    t, idx = search(patches, o, d, tmin, accel)
+    return t, idx, None
+
+
+KIND = Kind("patches", _search, occluded, probe, lambda a, idx, far, o, d: rebuild(a, idx, o, d))

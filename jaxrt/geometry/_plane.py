@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._math import V3, as_v3, dot, rows, safe_div, select, take
+from ._kind import Kind, nearest
 from ._sphere import UNROLL
 
 
@@ -35,15 +36,7 @@ def _each(planes: Planes, o, d):
 def search(planes: Planes, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmin: float):
     o, d = as_v3(o), as_v3(d)
     if planes.count <= UNROLL:
-        t, idx = None, None
-        for k, (tk, denom) in enumerate(_each(planes, o, d)):
-            tk = select((denom != 0) & (tk > tmin), tk, jnp.inf)
-            if t is None:
-                t, idx = tk, jnp.zeros(tk.shape, jnp.int32)
-                continue
-            better = tk < t
-            t, idx = select(better, tk, t), select(better, k, idx)
-        return t, idx
+        return nearest((select((denom != 0) & (tk > tmin), tk, jnp.inf),) for tk, denom in _each(planes, o, d))
     d = d.map(lambda a: jnp.broadcast_to(a, o.shape))  # a directional light's shadow rays share one d
     t, denom = _t(V3.of(planes.point)[None], V3.of(planes.normal)[None], o[:, None], d[:, None])
     t = select((denom != 0) & (t > tmin), t, jnp.inf)
@@ -72,3 +65,22 @@ def rebuild(planes: Planes, idx: Int[Array, " N"], o, d):
     n = take(V3.of(planes.normal), idx)
     t, _ = _t(take(V3.of(planes.point), idx), n, o, d)
     return select(jnp.isfinite(t), t, 0.0), (n.stack() if arrays else n)
+
+
+def probe(planes: Planes, idx):
+    """A ray that meets plane ``idx`` head-on at t = 1, at its point."""
+    x, n = take(V3.of(planes.point), idx), take(V3.of(planes.normal), idx)
+    return x + n, -n
+
+
+def _search(planes, o, d, tmin, accel):
+    t, idx = search(planes, o, d, tmin)
+    return t, idx, None
+
+
+def _rebuild(planes, idx, far, o, d):
+    t, n = rebuild(planes, idx, o, d)
+    return t, n, n
+
+
+KIND = Kind("planes", _search, lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild)

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._math import V3, as_v3, dot, rows, safe_sqrt, scale, select, take
+from ._kind import Kind, nearest
 
 UNROLL = 16  # up to this many shapes are tested one after the other (elementwise), more as (N, S) arrays
 
@@ -50,18 +51,14 @@ def search(spheres: Spheres, o: Float[Array, "N 3"], d: Float[Array, "N 3"], tmi
     o, d = as_v3(o), as_v3(d)
     if spheres.count <= UNROLL:  # one sphere at a time: every step elementwise over the rays
         c, r = rows(V3.of(spheres.center)), rows(spheres.radius)
-        t, idx, far = None, None, None
-        for k in range(spheres.count):
+
+        def each(k):
             t0, t1, ok = _roots(c[k], r[k], o, d)
             near = ok & (t0 > tmin)
-            fk = ok & ~near & (t1 > tmin)
-            tk = select(near, t0, select(fk, t1, jnp.inf))
-            if t is None:
-                t, idx, far = tk, jnp.zeros(tk.shape, jnp.int32), fk
-                continue
-            better = tk < t  # ties keep the lower index, as argmin does
-            t, idx, far = select(better, tk, t), select(better, k, idx), select(better, fk, far)
-        return t, idx, far
+            far = ok & ~near & (t1 > tmin)
+            return select(near, t0, select(far, t1, jnp.inf)), far
+
+        return nearest(each(k) for k in range(spheres.count))
     t0, t1, ok = _pairs(spheres, o, d)
     near = ok & (t0 > tmin)
     far = ok & ~near & (t1 > tmin)
@@ -102,3 +99,19 @@ def rebuild(spheres: Spheres, idx: Int[Array, " N"], far: Bool[Array, " N"], o, 
     x = o + d * t
     n = (x - c) / r
     return t, (n.stack() if arrays else n)
+
+
+def probe(spheres: Spheres, idx):
+    """A ray that meets sphere ``idx`` head-on, from above its top (its near root, at t = r)."""
+    c, r = take(V3.of(spheres.center), idx), take(spheres.radius, idx)
+    zero = jnp.zeros_like(r)
+    return c + V3(zero, zero, 2.0 * r), V3(zero, zero, zero - 1.0)
+
+
+def _rebuild(spheres, idx, far, o, d):
+    t, n = rebuild(spheres, idx, far, o, d)
+    return t, n, n
+
+
+KIND = Kind("spheres", lambda a, o, d, tmin, accel: search(a, o, d, tmin),
+            lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild)
