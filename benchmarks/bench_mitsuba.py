@@ -452,12 +452,13 @@ STAGE_LABELS = {
 def _scoped_stages():
     """Wrap each integrator stage in a ``jax.named_scope`` (module globals, restored after)."""
     from jaxrt import _integrator as I
+    from jaxrt import _materials as M
     from jaxrt import _render as R
 
-    targets = [(I, "closest_hit", "closest_hit"), (I, "occluded", "shadow_rays"), (I, "surface", "surface"),
-               (I, "_local", "shading"), (I, "_compact", "compaction"), (I, "_place", "compaction"),
+    targets = [(I, "closest_hit", "closest_hit"), (M, "occluded", "shadow_rays"), (I, "surface", "surface"),
+               (M, "local", "shading"), (I, "_compact", "compaction"), (I, "_place", "compaction"),
                (I, "_sample_branch", "sample_branch"), (I, "refract", "fresnel_refract"),
-               (I, "fresnel_exact", "fresnel_refract"), (I, "fresnel_schlick", "fresnel_refract"),
+               (M, "fresnel_exact", "fresnel_refract"), (M, "fresnel_schlick", "fresnel_refract"),
                (R, "camera_rays", "camera")]
     saved = [(mod, attr, getattr(mod, attr)) for mod, attr, _ in targets]
 
@@ -633,7 +634,7 @@ def level_occupancy(scene, spp):
         plan = R.make_plan(scene, (), spp=spp)
         sc = R._cast(R._on_device(scene, dtype), dtype)
         params = R.merge(scene, None, dtype)
-        mats = R._materials(sc, params, dtype)
+        mats = jaxrt._materials.table(sc.materials, params, dtype)
         key = jax.random.key(0)
         o, d = camera_rays(sc.camera, plan.sampler, plan.spp, jax.random.fold_in(key, 0), dtype)
         n = o.shape[0]

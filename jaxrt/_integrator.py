@@ -45,12 +45,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _lights, _shading
+from . import _materials
+from ._materials import Materials
 from ._math import V3, SymbolicZero, dot, normalize, select, take, tangent_zero, uniform_at, where
 from ._tricks import computed
 from ._tricks import move as move_tangent
-from ._optics import fresnel_exact, fresnel_schlick, refract
-from .geometry import MISS, SEARCH, closest_hit, occluded, surface
+from ._optics import refract
+from .geometry import MISS, SEARCH, closest_hit, surface
 
 BRANCHING = ("tree", "wavefront", "sample")
 
@@ -109,55 +110,6 @@ class Branches(NamedTuple):
     alive: tuple  # per branch: (N,) bool
 
 
-class Materials(NamedTuple):
-    """Per-material parameters, indexed by material id: tables of ``M`` rows given row by row
-    (tuples of scalars; colors as :class:`~jaxrt._math.V3` of such tuples), read with
-    :func:`~jaxrt._math.take`, so that each material's parameter keeps its own tangent."""
-
-    rho: V3
-    rho_s: V3
-    p: tuple  # M scalars
-    rho_r: V3
-    rho_t: V3
-    eta: tuple
-
-
-def _at_hits(plan: Plan, mats: Materials, m) -> Materials:
-    """The material parameters of each ray's hit (the fields the plan uses; the others ``None``),
-    read once per level into memory (``computed``): every shading term of every channel reads
-    them, and the fusions that would each recompute the table lookup stop at them."""
-    branch = plan.mirror or plan.refract
-    return computed(lambda mats, m: Materials(
-        rho=take(mats.rho, m) if plan.ambient or plan.diffuse else None,
-        rho_s=take(mats.rho_s, m) if plan.phong else None,
-        p=take(mats.p, m) if plan.phong else None,
-        rho_r=take(mats.rho_r, m) if branch and plan.mirror else None,
-        rho_t=take(mats.rho_t, m) if branch and plan.refract else None,
-        eta=take(mats.eta, m) if branch else None,
-    ), mats, m)
-
-
-def _local(plan: Plan, scene, at: Materials, params, surf, hit_n, v, eps):
-    """Ambient, Lambert and Phong at the hits (shadow rays included); ``at``: the hits'
-    material parameters (:func:`_at_hits`)."""
-    rho = at.rho
-    zero = jnp.zeros_like(surf.t)
-    out = V3(zero, zero, zero)
-    if plan.ambient:
-        out = out + _shading.ambient(rho, V3.of(params["ambient"]))
-    if not (plan.diffuse or plan.phong):
-        return out
-    rho_s, p = at.rho_s, at.p
-    for inc in _lights.incident(scene.lights, params, surf.x):
-        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps, plan.accel)
-        vis = select(blocked, 0.0, 1.0)
-        if plan.diffuse:
-            out = out + _shading.lambert(rho, inc.li, hit_n, inc.l) * vis
-        if plan.phong:
-            out = out + _shading.phong(rho_s, p, inc.li, hit_n, inc.l, v) * vis
-    return out
-
-
 def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key):
     """Shade one level; return its contribution per ray and the candidate children."""
     hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel)
@@ -168,8 +120,8 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     sign = select(inside, -1.0, 1.0)
     ng = surf.ng * sign
     n = where(dot(surf.ns, ng) < 0, -surf.ns, surf.ns)
-    at = _at_hits(plan, mats, surf.material)
-    local = _local(plan, scene, at, params, surf, n, v, eps)
+    at = _materials.at_hits(plan, mats, surf.material)
+    local = _materials.local(plan, scene, at, params, surf, n, v, eps)
     radiance = where(missed, V3.of(params["background"]), local)
     contrib = where(rays.alive, rays.w * radiance, 0.0)
     if depth >= plan.max_depth or not (plan.mirror or plan.refract):
@@ -180,20 +132,12 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     eta1 = select(inside, eta, 1.0)
     eta2 = select(inside, 1.0, eta)
     cos1 = dot(n, v)
-    if plan.uses_fresnel:
-        modes = np.array([{"none": 0, "exact": 1, "schlick": 2}[f] for f in plan.fresnel], np.int32)
-        mode = take(modes, m)
-        f = jnp.zeros_like(cos1)
-        if "exact" in plan.fresnel:
-            f = select(mode == 1, fresnel_exact(cos1, eta1, eta2), f)
-        if "schlick" in plan.fresnel:
-            f = select(mode == 2, fresnel_schlick(cos1, eta1, eta2), f)
-        fres = mode != 0
+    fres = _materials.fresnel(plan, m, cos1, eta1, eta2)
     ds, ws, oks = [], [], []
     if plan.mirror:
         w_r = at.rho_r
-        if plan.uses_fresnel:
-            w_r = where(fres, w_r * f, w_r)
+        if fres is not None:
+            w_r = where(fres[1], w_r * fres[0], w_r)
         ok = live & take(np.array(plan.can_reflect), m)
         ds.append(normalize(n * (2.0 * cos1) - v))
         ws.append(rays.w * w_r)
@@ -201,8 +145,8 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     if plan.refract:
         t, tir = refract(v, n, eta1 / eta2, cos1)
         w_t = at.rho_t
-        if plan.uses_fresnel:
-            w_t = where(fres, w_t * (1.0 - f), w_t)
+        if fres is not None:
+            w_t = where(fres[1], w_t * (1.0 - fres[0]), w_t)
         ok = live & ~tir & take(np.array(plan.can_refract), m)
         w_t = where(tir, 0.0, w_t)
         ds.append(normalize(t))

@@ -13,7 +13,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _edge
-from ._integrator import BRANCHING, Materials, Plan, Rays, trace
+from . import _materials
+from ._integrator import BRANCHING, Plan, Rays, trace
 from ._camera import camera_rays
 from . import _tricks
 from ._math import V3
@@ -104,19 +105,6 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     )
 
 
-def _materials(scene: Scene, params, dtype) -> Materials:
-    names = scene.materials or ("",)
-    if not scene.materials:  # no materials means no shapes; one inert row keeps the gathers valid
-        z = jnp.zeros((1,), dtype)
-        z3 = V3(z, z, z)
-        return Materials(z3, z3, z + 1, z3, z3, z + 1)
-    # row by row (``jaxrt._math.take``): a material's parameter that is not differentiated keeps
-    # a symbolic-zero tangent, and the reverse pass sums cotangents only for the rows that are
-    get = lambda f: tuple(jnp.asarray(params[f"{m}.{f}"]) for m in names)
-    rgb = lambda f: V3(*(tuple(r[c] for r in get(f)) for c in range(3)))
-    return Materials(rgb("rho"), rgb("rho_s"), get("p"), rgb("rho_r"), rgb("rho_t"), get("eta"))
-
-
 def _cast(tree, dtype):
     """Floating leaves to ``dtype``, others as they are, all as JAX arrays."""
     def cast(a):
@@ -138,7 +126,7 @@ def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
     rays = Rays(o, d, V3(one, one, one), jnp.arange(n, dtype=jnp.int32), jnp.ones((n,), bool))
     offset = row0 * cam.width * plan.spp
     eps = jnp.asarray(scene.epsilon, dtype)
-    radiance, dropped = trace(plan, scene, _materials(scene, params, dtype), params, rays,
+    radiance, dropped = trace(plan, scene, _materials.table(scene.materials, params, dtype), params, rays,
                               jax.random.fold_in(key, 1), eps, offset)
     # the mean over each pixel's samples per channel, then (rows, width, 3): the samples' radiance
     # never exists as an (N, 3) array

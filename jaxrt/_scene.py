@@ -23,9 +23,8 @@ from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate
 from .geometry._mesh import load_mesh
 
-MATERIAL_FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")
-COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")  # the material fields that are colours (3 channels)
-FRESNEL = ("none", "exact", "schlick")
+from ._materials import COLOR_FIELDS, FRESNEL
+from ._materials import FIELDS as MATERIAL_FIELDS
 SAMPLERS = ("center", "grid", "stratified", "random")
 
 

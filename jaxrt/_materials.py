@@ -1,0 +1,101 @@
+"""Materials: the fields of a material, their per-scene tables, the lookup at a hit, the local
+shading terms there (ambient, Lambert, Phong, with shadow rays) and the Fresnel weight of its
+child rays. The integrator (:mod:`jaxrt._integrator`) calls these; a texture lookup goes in
+:func:`at_hits`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import _lights, _shading
+from ._math import V3, select, take
+from ._optics import fresnel_exact, fresnel_schlick
+from ._tricks import computed
+from .geometry import occluded
+
+FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")  # a material's fields, as the scene format names them
+COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")  # the fields that are colours (3 channels)
+FRESNEL = ("none", "exact", "schlick")  # a material's Fresnel model
+
+
+class Materials(NamedTuple):
+    """Per-material parameters, indexed by material id: tables of ``M`` rows given row by row
+    (tuples of scalars; colors as :class:`~jaxrt._math.V3` of such tuples), read with
+    :func:`~jaxrt._math.take`, so that each material's parameter keeps its own tangent. At the
+    hits (:func:`at_hits`), the same fields per ray (``None`` where the plan does not use one)."""
+
+    rho: V3
+    rho_s: V3
+    p: tuple  # M scalars
+    rho_r: V3
+    rho_t: V3
+    eta: tuple
+
+
+def table(names, params, dtype) -> Materials:
+    """The materials ``names`` (a scene's, in id order) from the parameters ``params`` (paths
+    ``name.field``), row by row: a material's parameter that is not differentiated keeps a
+    symbolic-zero tangent, and the reverse pass sums cotangents only for the rows that are. No
+    materials (no shapes): one inert row keeps the lookups valid."""
+    if not names:
+        z = jnp.zeros((1,), dtype)
+        z3 = V3(z, z, z)
+        return Materials(z3, z3, z + 1, z3, z3, z + 1)
+    get = lambda f: tuple(jnp.asarray(params[f"{m}.{f}"]) for m in names)
+    rgb = lambda f: V3(*(tuple(r[c] for r in get(f)) for c in range(3)))
+    return Materials(rgb("rho"), rgb("rho_s"), get("p"), rgb("rho_r"), rgb("rho_t"), get("eta"))
+
+
+def at_hits(plan, mats: Materials, m) -> Materials:
+    """The material parameters of each ray's hit (material ids ``m``; the fields the plan uses,
+    the others ``None``), read once per level into memory (``computed``): every shading term of
+    every channel reads them, and the fusions that would each recompute the lookup stop at them."""
+    branch = plan.mirror or plan.refract
+    return computed(lambda mats, m: Materials(
+        rho=take(mats.rho, m) if plan.ambient or plan.diffuse else None,
+        rho_s=take(mats.rho_s, m) if plan.phong else None,
+        p=take(mats.p, m) if plan.phong else None,
+        rho_r=take(mats.rho_r, m) if branch and plan.mirror else None,
+        rho_t=take(mats.rho_t, m) if branch and plan.refract else None,
+        eta=take(mats.eta, m) if branch else None,
+    ), mats, m)
+
+
+def local(plan, scene, at: Materials, params, surf, n, v, eps) -> V3:
+    """Ambient, Lambert and Phong at the hits ``surf`` (normal ``n`` turned to the viewer ``v``),
+    each light's visibility by a shadow ray offset by ``eps``; ``at``: :func:`at_hits`."""
+    zero = jnp.zeros_like(surf.t)
+    out = V3(zero, zero, zero)
+    if plan.ambient:
+        out = out + _shading.ambient(at.rho, V3.of(params["ambient"]))
+    if not (plan.diffuse or plan.phong):
+        return out
+    for inc in _lights.incident(scene.lights, params, surf.x):
+        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps, plan.accel)
+        vis = select(blocked, 0.0, 1.0)
+        if plan.diffuse:
+            out = out + _shading.lambert(at.rho, inc.li, n, inc.l) * vis
+        if plan.phong:
+            out = out + _shading.phong(at.rho_s, at.p, inc.li, n, inc.l, v) * vis
+    return out
+
+
+def fresnel(plan, m, cos1, eta1, eta2):
+    """``(F, has_fresnel)`` per ray: the reflected fraction by each hit material's Fresnel model
+    (``plan.fresnel``, per material id ``m``) at incidence cosine ``cos1`` from ``eta1`` into
+    ``eta2``, and whether the material has one (the mirror ray is weighted ``F``, the refracted
+    ``1 - F``); ``None`` where no material that branches has one."""
+    if not plan.uses_fresnel:
+        return None
+    modes = np.array([FRESNEL.index(f) for f in plan.fresnel], np.int32)
+    mode = take(modes, m)
+    f = jnp.zeros_like(cos1)
+    if "exact" in plan.fresnel:
+        f = select(mode == FRESNEL.index("exact"), fresnel_exact(cos1, eta1, eta2), f)
+    if "schlick" in plan.fresnel:
+        f = select(mode == FRESNEL.index("schlick"), fresnel_schlick(cos1, eta1, eta2), f)
+    return f, mode != 0
