@@ -48,7 +48,7 @@ import numpy as np
 from . import _materials
 from ._materials import Materials
 from ._math import V3, SymbolicZero, dot, normalize, select, take, tangent_zero, uniform_at, where
-from ._tricks import computed
+from ._tricks import computed, derivative_in_memory
 from ._tricks import move as move_tangent
 from ._optics import refract
 from .geometry import MISS, SEARCH, closest_hit, surface
@@ -131,8 +131,13 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
     eta = at.eta
     eta1 = select(inside, eta, 1.0)
     eta2 = select(inside, 1.0, eta)
-    cos1 = dot(n, v)
+    # the derivatives of the cosine and of Fresnel's F computed into memory (``tangent_in_memory``):
+    # in reverse mode, with ``eta`` differentiated, each component of the rays' origins and
+    # directions reran the whole Fresnel and refraction derivative chain
+    cos1 = derivative_in_memory(dot(n, v))
     fres = _materials.fresnel(plan, m, cos1, eta1, eta2)
+    if fres is not None:
+        fres = (derivative_in_memory(fres[0]), fres[1])
     ds, ws, oks = [], [], []
     if plan.mirror:
         w_r = at.rho_r

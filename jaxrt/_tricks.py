@@ -26,14 +26,17 @@ times of the Mitsuba comparison scenes, each trick off in turn, one process; ``d
     linear primitives (``jaxrt_move``, ``jaxrt_unmove``), each the other's transpose; plain JAX
     transposes the gather into a scatter-add, a serial loop on XLA:CPU. Without it the glass
     scene's gradient takes 1.19x the time (mirrors 1.09x, the bundled scene 1.06x).
+``tangent_in_memory``
+    :func:`derivative_in_memory`: a tangent and its cotangent computed into memory (the
+    ``jaxrt_keep`` primitive, a linear identity lowered as a conditional), so the Fresnel and
+    refraction derivative chain is not rerun by every consumer of the rays' origins and
+    directions. Without it the glass scene's gradient (256x256, spp 4) takes 1.14x the time;
+    at 128x128 1.03x, the bundled scene 1.06x.
 
-Two more were measured and removed, each buying less than 10% (128x128, spp 4, gradients of
-the bundled scene, the glass and the mirror scene; ``docs/bench/tricks.md``): the Fresnel
-chain's tangent kept in memory by a custom primitive (``jaxrt_keep``: 1.06x the gradient's time
-without it on the bundled scene over 40 rounds, 1.03-1.04x on glass and mirrors) and
-``lax.cond`` linearized with its operand residuals forwarded (JAX's rule swapped while a render
-traced: 1.00-1.08x). Without them the gradient programs also compile faster (the bundled
-scene's 15-19 s against 19-22 s).
+One more was measured and removed, buying less than 10% (``docs/bench/tricks.md``): ``lax.cond``
+linearized with its operand residuals forwarded (JAX's rule, ``jax._src.lax.control_flow.
+conditionals._cond_linearize``, swapped while a render traced): without it the gradients take
+1.00-1.08x the time, and compile faster.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.custom_derivatives import SymbolicZero
 
-TRICKS = ("fusion_boundary", "gather_tangent")
+TRICKS = ("fusion_boundary", "gather_tangent", "tangent_in_memory")
 ENV = "JAXRT_PLAIN"
 
 
@@ -105,6 +108,8 @@ def _available(name: str) -> bool:
         return _jvp_jaxpr() is not None
     if name == "gather_tangent":
         return _permutation_primitives() is not None
+    if name == "tangent_in_memory":
+        return _keep_primitive() is not None
     raise ValueError(f"unknown trick {name!r}")
 
 
@@ -346,3 +351,73 @@ def move(t, src, slot):
     if not on("gather_tangent"):
         return _move_impl(t, src, slot)  # plain JAX: a gather, transposed into a scatter-add
     return _permutation_primitives()[0].bind(t, src, slot)
+
+
+# --------------------------------------------------------------------------- tangent_in_memory
+
+def _keep_impl(t):
+    """``t`` itself, through a three-way ``lax.switch`` whose index is always 1 (``_always``): the
+    conditional is a fusion boundary, so ``t`` is computed into memory where its consumers read it."""
+    zeros = lambda t: jnp.zeros_like(t)
+    return jax.lax.switch(_always(t).astype(jnp.int32), (zeros, lambda t: t, zeros), t)
+
+
+@functools.cache
+def _keep_primitive():
+    """``jaxrt_keep``: the identity, lowered as :func:`_keep_impl`; linear, its own transpose, and
+    batched as itself on the batched array. A primitive rather than the conditional itself: under
+    ``vmap`` the predicate of a ``lax.switch`` on a batched array is batched, JAX turns the
+    conditional into a select whose operands pass ``stop_gradient``, and that has no transpose."""
+    try:
+        from jax.extend.core import Primitive
+        from jax.interpreters import ad, batching, mlir
+    except ImportError:
+        return None
+
+    prim = Primitive("jaxrt_keep")
+    prim.def_impl(_keep_impl)
+    prim.def_abstract_eval(lambda t: jax.core.ShapedArray(t.shape, t.dtype))
+    mlir.register_lowering(prim, mlir.lower_fun(_keep_impl, multiple_results=False))
+
+    def jvp(primals, tangents):
+        (t,), (dt,) = primals, tangents
+        out = prim.bind(t)
+        if type(dt) is ad.Zero:
+            return out, ad.Zero.from_primal_value(out)
+        return out, prim.bind(ad.instantiate_zeros(dt))
+
+    def transpose(ct, t):
+        if type(ct) is ad.Zero:
+            return [None]
+        return [prim.bind(ad.instantiate_zeros(ct))]
+
+    ad.primitive_jvps[prim] = jvp
+    ad.primitive_transposes[prim] = transpose
+    batching.primitive_batchers[prim] = lambda args, dims: (prim.bind(args[0]), dims[0])
+    return prim
+
+
+def derivative_in_memory(x):
+    """``x`` itself; with ``tangent_in_memory`` on, its derivatives are kept in memory
+    (:func:`_derivative_in_memory`)."""
+    return _derivative_in_memory(x) if on("tangent_in_memory") else x
+
+
+@jax.custom_jvp
+def _derivative_in_memory(x):
+    """``x`` itself, whose tangent (forward mode) and cotangent (reverse mode) are computed into
+    memory here, as :func:`computed` does for values: XLA fuses the derivative's shared chain into
+    each consumer (in reverse mode, into the cotangent of every input it flows to) and runs it
+    again in each. The tangent passes ``jaxrt_keep``, a linear identity lowered as a conditional
+    (a fusion boundary) and transposed into itself, so the cotangent is kept in memory too."""
+    return x
+
+
+def _derivative_in_memory_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    if isinstance(dx, SymbolicZero) or not jnp.size(x):
+        return x, dx
+    return x, _keep_primitive().bind(dx)
+
+
+_derivative_in_memory.defjvp(_derivative_in_memory_jvp, symbolic_zeros=True)

@@ -1,5 +1,5 @@
 """``jaxrt._tricks``: each trick is its plain counterpart in value and in both derivatives, does
-what it is for (a fusion boundary, a gather in both modes), and can be
+what it is for (a fusion boundary, a gather in both modes, a tangent kept in memory), and can be
 switched off: ``JAXRT_PLAIN`` and :func:`jaxrt.plain` give programs free of them, whose images and
 gradients of the bundled scene and a glass scene equal the tricked ones to rounding."""
 
@@ -20,7 +20,7 @@ from jax.test_util import check_grads
 import jaxrt
 from jaxrt import _tricks as T
 from jaxrt._math import V3
-from jaxrt._tricks import computed, materialize, move
+from jaxrt._tricks import computed, derivative_in_memory, materialize, move
 
 RNG = np.random.default_rng(7)
 A = RNG.normal(size=(50, 3))
@@ -115,13 +115,45 @@ def test_move_is_the_compaction_gather_and_stays_a_gather_in_both_modes():
     assert "scatter" not in hlo
 
 
+def test_derivative_in_memory_is_the_identity_whose_derivatives_pass_a_conditional():
+    """``derivative_in_memory``: the value itself; derivatives in both modes against differences
+    (order 2) and exact Jacobians; the tangent and, transposed, the cotangent pass through a
+    conditional (the fusion boundary), a symbolic-zero tangent passes through as none; under
+    ``vmap`` (a batched predicate: a select, same values) and ``jit``."""
+    x = jnp.asarray([0.5, -1.0, 2.0], jnp.float64)
+    np.testing.assert_array_equal(np.asarray(derivative_in_memory(x)), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(jax.jit(derivative_in_memory)(x)), np.asarray(x))
+    f = lambda x: jnp.sin(derivative_in_memory(x * x)) * x
+    check_grads(f, (x,), order=2, modes=("fwd", "rev"))
+    exact = np.diag(np.cos(np.asarray(x) ** 2) * 2 * np.asarray(x) ** 2 + np.sin(np.asarray(x) ** 2))
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(x)), exact, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(x)), exact, rtol=1e-13)
+    loss = lambda x: jnp.sum(f(x))
+    assert "jaxrt_keep" in str(jax.make_jaxpr(jax.grad(loss))(x))
+    assert "jaxrt_keep" in str(jax.make_jaxpr(lambda x, t: jax.jvp(f, (x,), (t,)))(x, x))
+    assert "case" in jax.jit(jax.grad(loss)).lower(x).as_text()  # lowered as a conditional
+    # no tangent, no boundary: a value that nothing differentiates costs nothing
+    g = lambda y, c: derivative_in_memory(jax.lax.stop_gradient(c) * 2.0) + y
+    assert "jaxrt_keep" not in str(jax.make_jaxpr(jax.grad(lambda y, c: jnp.sum(g(y, c))))(x, x))
+    # batched both ways round: vmap of grad, and grad of vmap (a conditional on a batched predicate
+    # would become a select with stop_gradient operands, which cannot be transposed)
+    batch = jnp.stack([x, 2 * x])
+    each = np.stack([np.asarray(jax.grad(loss)(b)) for b in batch])
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(loss))(batch)), each, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(jax.grad(lambda b: jnp.sum(jax.vmap(loss)(b)))(batch)), each, rtol=1e-13)
+    check_grads(jax.vmap(f), (batch,), order=2, modes=("fwd", "rev"))
+    # edges: zero, a huge value and an empty array stay finite and exact
+    for y in (jnp.zeros(3), jnp.full(3, 1e300), jnp.zeros((0,))):
+        assert np.all(np.isfinite(np.asarray(jax.grad(lambda y: jnp.sum(derivative_in_memory(y)))(y))))
+
+
 def test_the_switch_reads_the_environment_and_names_what_it_does_not_know():
     code = ("import jaxrt, jaxrt._tricks as T; print(','.join(T.active()) or '-')")
     run = lambda value: subprocess.run([sys.executable, "-c", code], env={**os.environ, "JAXRT_PLAIN": value},
                                        capture_output=True, text=True)
     assert run("1").stdout.strip() == "-"
     assert run("0").stdout.strip() == ",".join(T.TRICKS)
-    assert run("gather_tangent ").stdout.strip() == "fusion_boundary"
+    assert run("gather_tangent ").stdout.strip() == "fusion_boundary,tangent_in_memory"
     bad = run("fusion_boundary,fast")
     assert bad.returncode != 0 and "JAXRT_PLAIN" in bad.stderr and "'fast'" in bad.stderr
     with pytest.raises(ValueError, match="unknown trick"):
@@ -132,9 +164,9 @@ def test_the_switch_reads_the_environment_and_names_what_it_does_not_know():
 def test_plain_turns_every_trick_off_for_the_programs_traced_inside_and_nests():
     x = jnp.asarray(S)
     src, slot = jnp.asarray([0, 2, 3, 0]), jnp.asarray([0, 4, 1, 2])
-    f = lambda x: jnp.sum(computed(jnp.sin, x)) + jnp.sum(materialize(x * x)) + jnp.sum(move(x[:4], src, slot))
+    f = lambda x: jnp.sum(computed(jnp.sin, x)) + jnp.sum(derivative_in_memory(x * x)) + jnp.sum(move(x[:4], src, slot))
     tricked = str(jax.make_jaxpr(jax.grad(f))(x))
-    assert "jaxrt_unmove" in tricked and "cond" in tricked
+    assert "jaxrt_unmove" in tricked and "jaxrt_keep" in tricked and "cond" in tricked
     with jaxrt.plain():
         assert T.active() == ()
         text = str(jax.make_jaxpr(jax.grad(f))(x))
