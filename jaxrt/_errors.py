@@ -11,7 +11,13 @@ class SceneError(ValueError):
     """
 
     def __init__(self, file: str | None, field: str, problem: str):
-        self.file = file or "<scene>"
-        self.field = field or "<root>"
+        self.file = _printable(file or "<scene>")
+        self.field = _printable(field) or "<root>"
         self.problem = problem
-        super().__init__(f"{self.file}: {self.field}: {problem}")
+        super().__init__(f"{self.file}: {self.field}: {_printable(problem)}")
+
+
+def _printable(text: str) -> str:
+    """``text`` with control characters escaped (a field named ``"\\n"`` in a document keeps the
+    message on one line)."""
+    return text if text.isprintable() else text.encode("unicode_escape").decode("ascii")

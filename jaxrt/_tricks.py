@@ -310,10 +310,10 @@ def _linear_permutation(name, impl, out_len):
     def batch(args, dims):
         t, src, slot = args
         dt, ds, dl = dims
-        if ds is not batching.not_mapped or dl is not batching.not_mapped:  # per-batch permutations
+        # an unbatched operand's dimension is None (``batching.not_mapped`` before jax 0.10.2)
+        if ds is not None or dl is not None:  # per-batch permutations
             return jax.vmap(impl, in_axes=(dt, ds, dl))(t, src, slot), 0
-        return prim.bind(jnp.moveaxis(t, dt, 0) if dt is not batching.not_mapped else t, src, slot), (
-            0 if dt is not batching.not_mapped else batching.not_mapped)
+        return prim.bind(jnp.moveaxis(t, dt, 0) if dt is not None else t, src, slot), (0 if dt is not None else None)
 
     ad.primitive_jvps[prim] = jvp
     batching.primitive_batchers[prim] = batch

@@ -10,7 +10,7 @@ import hypothesis.strategies as st
 import numpy as np
 import pytest
 import trimesh
-from hypothesis import HealthCheck, given, settings
+from hypothesis import example, HealthCheck, given, settings
 
 import jaxrt
 from jaxrt._render import parameters
@@ -536,6 +536,7 @@ def test_mutated_documents_load_or_raise_scene_error(d):
 
 @settings(max_examples=100, deadline=None)
 @given(json_values)
+@example({"\n": None})  # a field named by a newline: the message stays one line (found by this test)
 def test_random_json_values_raise_scene_error(value):
     assert _check_outcome(value) is None or isinstance(value, dict)
 
