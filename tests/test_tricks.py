@@ -189,19 +189,26 @@ def _scene(name, width, height, spp, depth):
     return jaxrt.scene_from_dict(doc)
 
 
-def _both_ways(scene, keys):
-    """Image, loss gradient (reverse mode) and a forward-mode derivative of the image, with the
-    tricks and without: two programs each way (the image comes with the forward derivative)."""
+def _both_ways(scene, keys, forward_mode=True):
+    """With the tricks and without: the image, the loss gradient (reverse mode) and, with
+    ``forward_mode``, a forward-mode derivative of the image (the image then comes with it; else
+    with the gradient, as its auxiliary output)."""
     p0 = {k: jnp.asarray(scene.params[k]) for k in keys}
     target = jnp.asarray(np.linspace(0.0, 0.5, scene.camera.height * scene.camera.width * 3)).reshape(
         scene.camera.height, scene.camera.width, 3)
-    loss = lambda p: jnp.mean((jaxrt.render(scene, p) - target) ** 2)
+
+    def loss(p):
+        image = jaxrt.render(scene, p)
+        return jnp.mean((image - target) ** 2), image
+
     tangent = {k: jnp.ones_like(v) * (0.1 + 0.05 * i) for i, (k, v) in enumerate(p0.items())}
     results = []
     for plain in (False, True):
         with (jaxrt.plain() if plain else contextlib.nullcontext()):
-            value, grad = jax.jit(jax.value_and_grad(loss))(p0)
-            image, dimage = jax.jit(lambda p, t: jax.jvp(lambda q: jaxrt.render(scene, q), (p,), (t,)))(p0, tangent)
+            (value, image), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(p0)
+            dimage = None
+            if forward_mode:
+                image, dimage = jax.jit(lambda p, t: jax.jvp(lambda q: jaxrt.render(scene, q), (p,), (t,)))(p0, tangent)
         results.append((image, value, grad, dimage))
     return results
 
@@ -213,24 +220,25 @@ def _assert_equal_to_rounding(tricked, plain, keys):
     for k in keys:
         assert np.all(np.isfinite(np.asarray(g[k]))) and np.all(np.isfinite(np.asarray(g_p[k])))
         np.testing.assert_allclose(np.asarray(g_p[k]), np.asarray(g[k]), rtol=1e-10, atol=1e-14, err_msg=k)
-    assert np.all(np.isfinite(np.asarray(dim)))
-    np.testing.assert_allclose(np.asarray(dim_p), np.asarray(dim), rtol=1e-10, atol=1e-13)
+    if dim is not None:
+        assert np.all(np.isfinite(np.asarray(dim)))
+        np.testing.assert_allclose(np.asarray(dim_p), np.asarray(dim), rtol=1e-10, atol=1e-13)
 
 
 def test_the_bundled_scene_renders_and_differentiates_the_same_without_the_tricks():
     """The default scene (Phong plastic, glass sphere, mirror floor) at a small size, in float64:
-    the image, the loss gradient w.r.t. the four fitted parameters and a forward-mode derivative of
-    the image equal, to rounding, with every trick and with none."""
+    the image and the loss gradient w.r.t. the four fitted parameters equal, to rounding, with
+    every trick and with none (one program each way; forward mode: the glass scene's test)."""
     scene = _scene("default", 24, 18, 1, 3)
     keys = ("plastic.rho", "plastic.rho_s", "plastic.p", "glass.eta")
-    tricked, plain = _both_ways(scene, keys)
+    tricked, plain = _both_ways(scene, keys, forward_mode=False)
     _assert_equal_to_rounding(tricked, plain, keys)
 
 
 @pytest.mark.slow  # four programs of a mirror + glass scene
 def test_the_glass_scene_renders_and_differentiates_the_same_without_the_tricks():
     """The Mitsuba comparison's glass scene (a mirror and a glass sphere: compacted chunked
-    levels, refraction), its reflectances and ``eta``."""
+    levels, refraction), its reflectances and ``eta``, in both modes (reverse and forward)."""
     scene = _scene("glass", 24, 24, 1, 3)
     keys = ("mirror.rho_r", "glass.rho_t", "glass.eta")
     tricked, plain = _both_ways(scene, keys)
