@@ -5,15 +5,15 @@ fusion (wrong shadows and mesh images; ``tests/test_known_issues.py`` keeps the 
 Where jaxlib 0.10.2 or newer is installed, :func:`apply` turns that fusion off through
 ``XLA_FLAGS`` (``--xla_cpu_experimental_ynn_fusion_type=``) before JAX starts its backend: it runs
 when ``jaxrt`` is imported. A ``XLA_FLAGS`` that already names the fusion is left as it is. A
-program that started JAX's CPU backend before importing jaxrt must set the flag itself (a
-warning says so). 0.10.1 has neither the bug nor the flag (XLA rejects unknown flags), so nothing
+program that started JAX's CPU backend before importing jaxrt must set the flag itself (public
+JAX cannot tell whether the backend has started, so nothing here can). 0.10.1 has neither the bug nor the flag (XLA rejects unknown flags), so nothing
 is set there.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
+import re
 from importlib import metadata
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
@@ -22,8 +22,6 @@ FIRST_BAD = (0, 10, 2)
 
 def _version(text: str) -> tuple[int, ...]:
     """``"0.10.2rc1"`` -> ``(0, 10, 2)``: the leading numbers of a release string."""
-    import re
-
     return tuple(int(n) for n in re.findall(r"\d+", re.match(r"[\d.]*", text).group())[:3])
 
 
@@ -46,23 +44,6 @@ def apply() -> bool:
         return True
     if not needs_ynn_flag():
         return False
-    if _backend_started():
-        warnings.warn(f"jaxlib {'.'.join(map(str, jaxlib_version()))} miscompiles some reductions on CPU; JAX's "
-                      f"backend started before jaxrt was imported, so set XLA_FLAGS={YNN_FLAG} yourself "
-                      "(or import jaxrt first)", RuntimeWarning, stacklevel=3)
-        return False
     os.environ["XLA_FLAGS"] = (flags + " " + YNN_FLAG).strip()
     return True
 
-
-def _backend_started() -> bool:
-    """Whether JAX has created its backends (then ``XLA_FLAGS`` is read already); ``False`` when
-    this JAX cannot say."""
-    import sys
-
-    bridge = sys.modules.get("jax._src.xla_bridge")
-    check = getattr(bridge, "backends_are_initialized", None)
-    try:
-        return bool(check()) if check else False
-    except Exception:  # noqa: BLE001 - a JAX whose bridge differs: assume not started
-        return False

@@ -2,7 +2,8 @@
 
 * ``jaxrt`` (the renderer) imports neither ``fitting`` nor ``jaxrt_tools``; ``fitting`` does not
   import ``jaxrt_tools``: every edge of the import graph points down.
-* No module imports ``jax._src`` (or registers a primitive through ``jax.interpreters``) except
+* No module imports ``jax._src`` (or registers a primitive through ``jax.interpreters``), nor
+  names a ``jax._src`` module in its code (``sys.modules["jax._src..."]``), except
   ``jaxrt/_tricks.py``, the one module for tricks, and there only inside functions, run when a
   trick is used.
 """
@@ -61,4 +62,26 @@ def test_jax_internals_only_in_the_tricks_module_and_only_when_used():
                 private = name.startswith("jax._src") or name.startswith("jax.interpreters")
                 if private and (path != os.path.join("jaxrt", "_tricks.py") or top):
                     found.append(f"{path}:{line} imports {name}{' at module level' if top else ''}")
+    assert not found, "\n".join(found)
+
+
+def _docstrings(tree):
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                yield id(first.value)
+
+
+def test_no_module_but_the_tricks_names_jax_internals_in_its_code():
+    found = []
+    for package in LAYERS:
+        for path, tree in modules(package):
+            if path == os.path.join("jaxrt", "_tricks.py"):
+                continue
+            docs = set(_docstrings(tree))
+            for node in ast.walk(tree):
+                if (isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs
+                        and "jax._src" in node.value):
+                    found.append(f"{path}:{node.lineno} names {node.value!r}")
     assert not found, "\n".join(found)

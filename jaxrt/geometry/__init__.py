@@ -23,7 +23,7 @@ from ._sphere import Spheres
 
 KIND_ORDER = (_sphere.KIND, _plane.KIND, _patch.KIND)  # searched in this order (ties keep the first)
 MISS = 0  # a kind's code is its position in KIND_ORDER plus one
-SPHERE, PLANE, PATCH = (KIND_ORDER.index(k) + 1 for k in (_sphere.KIND, _plane.KIND, _patch.KIND))
+SPHERE, PLANE, PATCH = range(1, len(KIND_ORDER) + 1)
 KINDS = tuple(range(len(KIND_ORDER) + 1))  # MISS and every kind; a new kind in KIND_ORDER makes room below
 KIND_BITS = max(1, (len(KINDS) - 1).bit_length())  # the low bits of a packed search result (_pack)
 FAR_BIT = 1 << KIND_BITS  # the next bit: the sphere's far root
