@@ -37,6 +37,13 @@ GLASS = {
 }
 
 
+def glass_scene(max_depth=4):
+    """The GLASS scene; the plan-variant checks (slow set) render it at depth 2, which runs every
+    kind of level (the camera's, the scan over levels, the last) in one program a fifth smaller
+    to compile than depth 4's (tree branching: unrolled, its batches doubling per level)."""
+    return jaxrt.scene_from_dict(dict(GLASS, render=dict(GLASS["render"], max_depth=max_depth)))
+
+
 @pytest.fixture
 def chunk(monkeypatch):
     """Render with a given chunk size: ``chunk(n)`` makes every plan use ``n`` rays per chunk."""
@@ -47,10 +54,10 @@ def chunk(monkeypatch):
     return use
 
 
-@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
+@pytest.mark.slow  # plan variants, each its own program (30-150 s)
 @pytest.mark.parametrize("branching", ["wavefront", "tree", "sample"])
 def test_chunked_levels_render_the_same_image(chunk, branching):
-    scene = jaxrt.scene_from_dict(GLASS)
+    scene = glass_scene(2)
     chunk(-1)
     whole, info = jaxrt.render(scene, branching=branching, return_info=True)
     whole = np.asarray(whole)
@@ -62,9 +69,9 @@ def test_chunked_levels_render_the_same_image(chunk, branching):
         assert float(info["dropped_weight"]) == 0.0
 
 
-@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
+@pytest.mark.slow  # plan variants, each its own program (30-150 s)
 def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
-    scene = jaxrt.scene_from_dict(GLASS)
+    scene = glass_scene(2)
     paths = ("glass.eta", "glass.rho_t", "floor.rho", "gold.rho_r", "gold.p")
     p0 = {k: jnp.asarray(scene.params[k]) for k in paths}
 
@@ -83,7 +90,7 @@ def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
     check_grads(loss, (smooth,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.slow  # plan variants, each its own depth-4 program (40-190 s)
+@pytest.mark.slow  # plan variants, each its own program (30-150 s)
 @pytest.mark.parametrize("branching,capacity", [("wavefront", None), ("wavefront", 0.3), ("tree", None),
                                                 ("sample", None)])
 def test_lazy_reads_give_the_same_image_and_gradients(monkeypatch, branching, capacity):
@@ -92,7 +99,7 @@ def test_lazy_reads_give_the_same_image_and_gradients(monkeypatch, branching, ca
     and dropped weight included; differentiated anyway (checked on the overflowing wavefront,
     whose reads cover every case: interleaved branches, dropped rays), they give the same
     gradients."""
-    scene = jaxrt.scene_from_dict(GLASS)
+    scene = glass_scene(2)
     assert R.make_plan(scene).lazy and not R.make_plan(scene, ("glass.eta",)).lazy
     make = R.make_plan
     use = lambda lazy: monkeypatch.setattr(

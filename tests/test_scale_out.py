@@ -12,7 +12,7 @@ import pytest
 
 import jaxrt
 
-pytestmark = pytest.mark.slow  # four simulated devices in a subprocess (3 min)
+pytestmark = pytest.mark.slow  # four simulated devices in a subprocess (3-5 min)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

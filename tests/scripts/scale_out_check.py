@@ -33,7 +33,7 @@ def check(name, got, want, tol=1e-10):
 
 
 for branching in ("wavefront", "sample"):
-    kw = dict(spp=4, sampler="random", max_depth=3, branching=branching, seed=3)
+    kw = dict(spp=4, sampler="random", max_depth=2, branching=branching, seed=3)
     ref = jaxrt.render(scene, **kw)
     check(f"sharded render ({branching})", jaxrt.render(scene, mesh=mesh, **kw), ref)
     check(f"tiled render ({branching}, tile 4)", jaxrt.render(scene, tile=4, **kw), ref)
@@ -68,7 +68,7 @@ from jaxrt import _render  # noqa: E402
 
 before = (_render._sharded_program.cache_info().misses, _render._batch_program.cache_info().misses)
 with jax.log_compiles(False):
-    jaxrt.render(scene, {"glass.eta": jnp.asarray(1.6)}, mesh=mesh, spp=4, sampler="random", max_depth=3, seed=5)
+    jaxrt.render(scene, {"glass.eta": jnp.asarray(1.6)}, mesh=mesh, spp=4, sampler="random", max_depth=2, seed=5)
     jaxrt.render_batch(views, {"glass.eta": 1.7}, spp=1, mesh=mesh)
 after = (_render._sharded_program.cache_info().misses, _render._batch_program.cache_info().misses)
 check("sharded and batched programs reused", np.asarray(after), np.asarray(before), 0)
