@@ -146,7 +146,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         ok = live & take(np.array(plan.can_reflect), m)
         ds.append(normalize(n * (2.0 * cos1) - v))
         ws.append(rays.w * w_r)
-        oks.append(ok)
+        oks.append(_carries(plan, ok, ws[-1]))
     if plan.refract:
         t, tir = refract(v, n, eta1 / eta2, cos1)
         w_t = at.rho_t
@@ -156,7 +156,7 @@ def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, de
         w_t = where(tir, 0.0, w_t)
         ds.append(normalize(t))
         ws.append(rays.w * w_t)
-        oks.append(ok)
+        oks.append(_carries(plan, ok, ws[-1]))
     return contrib, Branches(surf.x, rays.sample, tuple(ds), tuple(ws), tuple(oks))
 
 
@@ -310,6 +310,17 @@ def _sample_branch(br: Branches, key, offset) -> Branches:
     inv = select(prob > 0, 1.0 / select(prob > 0, prob, 1.0), 0.0)
     return Branches(br.o, br.sample, (where(take_r, d_r, d_t),), (where(take_r, w_r, w_t) * inv,),
                     (select(take_r, ok_r, ok_t),))
+
+
+def _carries(plan: Plan, ok, w: V3):
+    """``ok`` for a child of weight ``w``: in a program that differentiates nothing
+    (``plan.lazy``) a child whose weight is exactly 0 in every channel (underflowed after many
+    bounces inside glass, or a Fresnel factor of 0) is no ray, so the levels end when every path
+    has (the while loop in :func:`trace`); the image is the same. Where parameters are
+    differentiated it stays a ray: its weight's derivative need not be 0."""
+    if not plan.lazy:
+        return ok
+    return ok & ((w.x != 0) | (w.y != 0) | (w.z != 0))
 
 
 def _pick(plan: Plan, br: Branches, key, offset) -> Branches:
@@ -477,6 +488,20 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         for depth in range(1, plan.max_depth):
             rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
             cap, dropped = cap_after(cap), dropped + lost
+    elif plan.max_depth > 1 and plan.lazy:
+        # nothing differentiated: the levels stop when no ray is left alive (the live rays come
+        # first, so ``alive[0]`` says whether there is one), and a max_depth far beyond the
+        # scene's longest path costs nothing
+        def more(carry):
+            depth, rays = carry[0], carry[1]
+            return (depth < plan.max_depth) & rays.alive[0]
+
+        def next_level(carry):
+            depth, rays, radiance, dropped = carry
+            rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
+            return depth + 1, rays, radiance, dropped + lost
+
+        _, rays, radiance, dropped = jax.lax.while_loop(more, next_level, (jnp.int32(1), rays, radiance, dropped))
     elif plan.max_depth > 1:  # levels 1 .. max_depth-1 make children; level max_depth does not
         rays, radiance = _differentiable_carry(plan, mats, zero, rays, radiance)
 

@@ -17,24 +17,40 @@ def reflect(v, n):
     return scale(n, 2.0 * dot(n, v)) - v
 
 
+# The index ratio ``eta1/eta2`` the formulas see is clamped to ``[1/RATIO_LIMIT, RATIO_LIMIT]``:
+# the format allows eta up to 1e30, whose square overflows float32 (3.4e38), and
+# ``refract_cos2_sq`` squares the ratio. Clamping changes a result only where ``sin1`` lies
+# below ``1/RATIO_LIMIT`` (1e-15, below float32's resolution of a unit direction): such a ray
+# is totally internally reflected from eta = 1e15 on whatever the index.
+RATIO_LIMIT = 1e15
+
+
+def _ratio(ratio):
+    return jnp.clip(ratio, 1.0 / RATIO_LIMIT, RATIO_LIMIT)
+
+
 def refract_cos2_sq(cos1, ratio):
     """``1 - ratio^2 (1 - cos1^2)`` with ``ratio = eta1/eta2``: below 0 means total internal reflection.
+    ``ratio`` is clamped to ``[1e-15, 1e15]`` (``RATIO_LIMIT``), so no square overflows.
 
     Evaluated as ``(1 - ratio)(1 + ratio) + (ratio cos1)^2``, which has no cancellation where the
     indices match: at ``ratio = 1`` it is exactly ``cos1^2`` (the plain form rounds
     ``1 - (1 - cos1^2)`` to 0 for ``cos1`` below ~3e-4 in float32, so ``eta = 1`` reflected
     everything at grazing incidence).
     """
+    ratio = _ratio(ratio)
     return (1.0 - ratio) * (1.0 + ratio) + jnp.square(ratio * cos1)
 
 
 def refract(v, n, ratio, vn=None):
     """Snell's law: ``t = ratio ((v.n) n - v) - n sqrt(1 - ratio^2 (1 - (v.n)^2))``.
 
-    Returns ``(t, tir)``; where ``tir`` is true there is no refracted ray and ``t`` is 0. ``vn``:
+    Returns ``(t, tir)``; where ``tir`` is true there is no refracted ray and ``t`` is 0. ``ratio``
+    is clamped as in :func:`refract_cos2_sq`. ``vn``:
     ``v.n`` where the caller has it already.
     """
     vn = dot(v, n) if vn is None else vn
+    ratio = _ratio(ratio)
     k = refract_cos2_sq(vn, ratio)
     tir = k < 0
     t = scale(scale(n, vn) - v, ratio) - scale(n, safe_sqrt(k))

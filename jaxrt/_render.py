@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import weakref
 from typing import Mapping, Optional
 
@@ -227,10 +228,11 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves(dict(params or {})))
     plan = make_plan(scene, tuple(params or ()), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
                      branching=branching, capacity=capacity, accel=accel, lazy=not traced)
+    h = scene.camera.height
+    check_size(scene.camera.width, h, plan, dtype, tile=tile, traced=traced, mesh=mesh)
     merged = merge(scene, params, dtype)
     seed = jnp.asarray(scene.settings.seed if seed is None else seed, jnp.uint32)
     dev = _on_device(scene, dtype)
-    h = scene.camera.height
 
     def core(merged):
         if mesh is not None and mesh.devices.size > 1:
@@ -249,6 +251,75 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
 # on the diffuse scene and 0.84x on the mirror scene; 2^17 and 2^16 were no faster on the
 # diffuse scene and slower on the mirror scene (``docs/bench/mitsuba.md``)
 AUTO_TILE_SAMPLES = 1 << 18
+
+# Camera samples one render can hold: sample indices (and the random streams keyed on them)
+# are int32.
+MAX_SAMPLES = 2**31 - 1
+# Working memory per camera sample of one program, float32 (``compiled.memory_analysis()`` of
+# the bundled scene at 64x48 to 128x96, spp 1 and 4, depth 4): 260-320 bytes forward, about
+# 1100 bytes for the gradient of one parameter. The floor of what a render needs, doubled in
+# float64; reverse mode keeps more per level at greater depths.
+BYTES_PER_SAMPLE = {False: 256, True: 1024}
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory a render may use: the device's limit where it reports one (GPU), else
+    the host's available memory (``MemAvailable`` of ``/proc/meminfo``, or physical memory);
+    None where neither is known."""
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # a backend without memory statistics
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_size(width: int, height: int, plan: Plan, dtype, *, tile=None, traced=False, mesh=None):
+    """Raise ``ValueError`` (one line: the limit, the figures and what to do) before anything is
+    allocated for a render past what one program can index (:data:`MAX_SAMPLES` camera
+    samples) or past the memory available (:func:`available_memory`): the image itself, plus
+    the working memory of the samples one program holds at once (:data:`BYTES_PER_SAMPLE`; a
+    forward render runs in tiles of about :data:`AUTO_TILE_SAMPLES`, a differentiated one holds
+    the whole image, or ``tile`` rows)."""
+    n = width * height * plan.spp
+    if n > MAX_SAMPLES:
+        raise ValueError(
+            f"{width}x{height} pixels at {plan.spp} samples per pixel are {n:.4g} camera samples, more than the "
+            f"{MAX_SAMPLES} one render can index; use fewer samples per pixel (render.spp, --spp) or a smaller "
+            "image (camera.width, camera.height)")
+    item = jnp.dtype(dtype).itemsize
+    image = width * height * 3 * item
+    if tile is not None:
+        held = min(height, max(1, int(tile))) * width * plan.spp
+    elif traced:
+        held = n
+    else:
+        rows = _auto_tile(plan, width, height)
+        held = n if rows is None else rows * width * plan.spp
+    if mesh is not None and mesh.devices.size > 1:
+        held = -(-held // mesh.devices.size)  # each device holds its own rows
+    need = image + held * BYTES_PER_SAMPLE[bool(traced)] * item // 4
+    avail = available_memory() if need > 1 << 28 else None  # a small render is not checked
+    if avail is not None and need > avail:
+        hint = "fewer samples per pixel or a smaller image" if traced else \
+            "fewer samples per pixel, a smaller image or fewer rows per tile (tile, --tile)"
+        if image > avail:
+            hint = "a smaller image (camera.width, camera.height)"
+        raise ValueError(
+            f"a {width}x{height} render at {plan.spp} samples per pixel needs at least {need / 2**30:.3g} GiB "
+            f"(the image {image / 2**30:.3g} GiB), more than the {avail / 2**30:.3g} GiB of memory available; "
+            f"use {hint}")
 
 
 def _auto_tile(plan: Plan, width: int, height: int) -> Optional[int]:

@@ -494,7 +494,7 @@ _WEIGHTS = np.random.default_rng(0).uniform(0.5, 1.5, (7, 8, 3))
 
 class Grid:
     """The render of one variant as a scalar loss of the flat parameter vector, and the grid of
-    extreme parameter values: p x rho x rho_s x eta = 4 x 2 x 2 x 4 points."""
+    extreme parameter values: p x rho x rho_s x eta = 5 x 2 x 2 x 5 points (p and eta up to 1e30)."""
 
     def __init__(self, camera, light, dt):
         self.scene = scene = jaxrt.scene_from_dict(slab_doc(camera, light))
@@ -504,7 +504,7 @@ class Grid:
         unravel = self.unravel
         self.loss = lambda th: jnp.sum(w * jaxrt.render(scene, unravel(th), spp=1, max_depth=1, branching="tree"))
         points = []
-        for p, rho, rho_s, eta in itertools.product(P_GRID, [0.0, 1.0], [0.0, 1.0], ETA_GRID):
+        for p, rho, rho_s, eta in itertools.product(P_GRID + [1e30], [0.0, 1.0], [0.0, 1.0], ETA_GRID + [1e30]):
             q = dict(params, **{"wall.p": jnp.asarray(p, dt), "glass.eta": jnp.asarray(eta, dt),
                                 "wall.rho": jnp.full(3, rho, dt), "wall.rho_s": jnp.full(3, rho_s, dt)})
             points.append(ravel_pytree(q)[0])
