@@ -419,7 +419,9 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     so random choices depend only on the sample, not on how the image is split.
 
     Levels whose ray batches have the same size (all levels after the first, except in the
-    exact tree) run as one ``lax.scan``, so compile time does not grow with ``max_depth``;
+    exact tree) run as one loop, so compile time does not grow with ``max_depth``: a
+    ``lax.while_loop`` that ends when no ray is left alive where nothing is differentiated
+    (``plan.lazy``), else a ``lax.scan`` over every level (reverse mode needs its length);
     the exact tree is unrolled, its batches doubling per level. Every level after the first
     holds its live rays first and runs in chunks (``_chunked``), each placing its children in
     the next level as it goes (``_place``): a level's cost follows the rays still alive.
