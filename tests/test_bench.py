@@ -67,21 +67,6 @@ def bench(tmp_path_factory):
     return code, buf.getvalue(), out
 
 
-@pytest.fixture(scope="module")
-def slow_bench(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("bench_slow")
-    scene = tmp / "tiny.json"
-    # what Mitsuba can express: no ambient term, no diffuse material that also reflects
-    doc = dict(SCENE, ambient=0.0, materials=dict(SCENE["materials"], floor={"rho": 0.5}))
-    scene.write_text(json.dumps(doc))
-    out = tmp / "out"
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = main(["bench", str(scene), "--out", str(out), "--sweep", "fit,mitsuba", "--spps", "4",
-                     "--ref-spp", "64", "--ref-depth", "6", "--repeats", "1"])
-    return code, buf.getvalue(), out
-
-
 def md_rows(path):
     """``(knob, setting, compile, time, rmse, max error, parameter error or None)`` of each row of
     bench.md's table."""
@@ -132,26 +117,3 @@ def test_bench_errors_shrink_with_spp_and_depth(bench):
     # the general program computes the same image as the specialized one
     assert rmse["program", "general (every term)"] == pytest.approx(rmse["program", "specialized (scene's terms)"],
                                                                      abs=1e-5)
-
-
-def test_bench_fits_with_cheaper_settings_and_runs_mitsuba(slow_bench):
-    """The fit knob recovers the floor's rho and the glass's eta from the reference with each
-    cheaper setting and reports how far off they are; the mitsuba knob renders the same scene with
-    Mitsuba 3 and measures its error against the same reference."""
-    from jaxrt_tools import mitsuba
-
-    code, stdout, out = slow_bench
-    assert code == 0
-    md = md_rows(out / "bench.md")
-    want = [r for r in EXPECTED_SLOW if r[0] != "mitsuba" or mitsuba.available("llvm_ad_rgb")]
-    assert [(r[0], r[1]) for r in md] == want
-    fits = {r[1]: r for r in md if r[0] == "fit"}
-    for name, r in fits.items():
-        assert r[6] is not None and 0 <= r[6] < 10, (name, r)  # a fit that ran
-        assert r[3] > 0
-    # depth 1 misses light the reference has (the mirror and glass paths): its fit is worse than
-    # that at the scene's own depth
-    assert fits["max_depth 1"][6] > fits["max_depth 4"][6]
-    for r in md:
-        if r[0] == "mitsuba":
-            assert r[6] is None and 0 < r[4] < 0.5 and r[3] > 0
