@@ -34,7 +34,7 @@ import numpy as np
 
 import jaxrt
 
-from ._params import Component, FitError, forward
+from ._params import Component, FitError
 
 
 # ----------------------------------------------------------------------------- targets

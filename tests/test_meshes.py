@@ -2,7 +2,6 @@
 smooth normals; and each mesh error names its field."""
 
 import json
-import math
 import os
 
 import numpy as np
