@@ -4,6 +4,7 @@ no ray is left alive. (Extreme parameter values, p and eta up to 1e30 included, 
 ``tests/test_stability.py``'s grid.)"""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -71,3 +72,107 @@ def test_a_max_depth_far_beyond_the_longest_path_renders_the_same_image():
     image of max_depth 8 in the time of a few levels, not a million (which would run for hours)."""
     sc = scene()
     np.testing.assert_array_equal(np.asarray(jaxrt.render(sc, max_depth=10**6)), np.asarray(jaxrt.render(sc)))
+
+
+# ------------------------------------------------- a property: every allowed value gives finite numbers
+
+import hypothesis.strategies as st  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+
+from test_stability import precision  # noqa: E402
+
+
+def _log_uniform(lo, hi, extra=()):
+    """Floats spread over decades from ``lo`` to ``hi``, with the ends and ``extra`` drawn often."""
+    return st.one_of(st.sampled_from([lo, hi, *extra]),
+                     st.floats(np.log10(lo), np.log10(hi)).map(lambda e: float(10.0 ** e)))
+
+
+COLOR = st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0))
+# what the format allows, at its extremes: eta from 1 + 1e-12 to 1e30, Phong exponents from 0 to
+# 1e30, light powers and irradiances from 1e-30 to 1e30
+VALUES = {
+    "eta": _log_uniform(1.0 + 1e-12, 1e30, (1.0, 1.5, 1.0 + 1e-6, 1e15)),
+    "p": st.one_of(st.just(0.0), _log_uniform(1e-30, 1e30, (1.0, 40.0, 1e4))),
+    "power": _log_uniform(1e-30, 1e30, (1.0, 300.0)),
+    "ambient": st.one_of(st.just(0.0), _log_uniform(1e-30, 1e3)),
+}
+
+
+def _kind(path):
+    name = path.rsplit(".", 1)[-1]
+    if name in ("eta", "p"):
+        return name
+    if name in ("power", "irradiance"):
+        return "power"
+    if name in ("ambient", "background"):
+        return "ambient"
+    return "color"
+
+
+@st.composite
+def parameter_sets(draw, paths_and_shapes):
+    out = {}
+    for path, shape in paths_and_shapes:
+        kind = _kind(path)
+        strategy = COLOR if kind == "color" else VALUES[kind]
+        out[path] = np.asarray(draw(st.lists(strategy, min_size=3, max_size=3)) if shape == (3,) else draw(strategy))
+    return out
+
+
+_PROGRAMS = {}
+
+
+def _program(dtype):
+    """The bundled scene, small, with every parameter traced: its image, the gradient of a
+    weighted sum of it (reverse mode) and its derivative along a tangent (forward mode), in one
+    compiled program per precision, for any values."""
+    if dtype not in _PROGRAMS:
+        with open(os.path.join(os.path.dirname(jaxrt.__file__), "scenes", "default.json")) as f:
+            doc = json.load(f)
+        doc["camera"].update(width=8, height=6)
+        doc["render"].update(spp=1, max_depth=2)
+        sc = jaxrt.scene_from_dict(doc)
+        keys = sorted(jaxrt.parameters(sc))
+        w = np.random.default_rng(0).uniform(0.5, 1.5, (6, 8, 3))
+
+        def f(p):
+            image = jaxrt.render(sc, p)
+            return jnp.sum(jnp.asarray(w, image.dtype) * image), image
+
+        @jax.jit
+        def program(p):
+            (loss, image), g = jax.value_and_grad(f, has_aux=True)(p)
+            t = {k: jnp.ones_like(v) for k, v in p.items()}
+            _, (d_loss, d_image) = jax.jvp(f, (p,), (t,))
+            return image, g, d_image
+
+        shapes = [(k, np.shape(jaxrt.parameters(sc)[k])) for k in keys]
+        _PROGRAMS[dtype] = program, shapes
+    return _PROGRAMS[dtype]
+
+
+# float32 (the default, where overflow comes first) in the main set; float64 in the slow set
+@pytest.mark.parametrize("dtype", [pytest.param("float64", marks=pytest.mark.slow), "float32"])
+def test_every_allowed_value_renders_and_differentiates_to_finite_numbers(dtype):
+    """Hypothesis draws every parameter of the bundled scene (colours in [0, 1] with their ends;
+    eta, p, light powers and the ambient term over all their decades, their ends included) and
+    renders and differentiates the scene in both modes: no traceback, no non-finite value, and
+    each case within a time budget (hypothesis's ``deadline``: the program is compiled first)."""
+    with precision(dtype) as dt:
+        program, shapes = _program(dtype)
+        jax.block_until_ready(program({k: jnp.zeros(s, dt) + 0.5 for k, s in shapes}))  # compile first
+
+        @settings(max_examples=30, deadline=10_000, derandomize=True,
+                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+        @given(parameter_sets(shapes))
+        def check(values):
+            image, g, d_image = program({k: jnp.asarray(v, dt) for k, v in values.items()})
+            assert np.all(np.isfinite(np.asarray(image))), ("image", values)
+            assert np.all(np.isfinite(np.asarray(d_image))), ("forward-mode derivative", values)
+            bad = [k for k, v in g.items() if not np.all(np.isfinite(np.asarray(v)))]
+            assert not bad, ("gradient", bad, values)
+
+        check()
