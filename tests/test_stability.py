@@ -602,11 +602,13 @@ SCALED_PATHS = ["floor.rho", "floor.rho_r", "plastic.rho_s", "plastic.p", "glass
 
 @pytest.mark.slow  # value, gradient and jacfwd of two scaled scenes (50-60 s)
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_scenes_scaled_by_1e3_either_way(dtype):
+def test_scenes_scaled_by_1e6_either_way(dtype):
+    """The same scene scaled by 1e-6 and by 1e6 (the point light's power by the square): the same
+    image and gradients, finite, in float32 and float64 (issue 26's range)."""
     with precision(dtype) as dt:
         out = {}
         w = jnp.asarray(np.random.default_rng(2).uniform(0.5, 1.5, (6, 8, 3)), dt)
-        for s in (1e-3, 1e3):
+        for s in (1e-6, 1e6):
             scene = jaxrt.scene_from_dict(scaled_doc(s))
             params = {k: jnp.asarray(v, dt) for k, v in jaxrt.parameters(scene).items() if k in SCALED_PATHS}
             th, unravel = ravel_pytree(params)
@@ -618,5 +620,5 @@ def test_scenes_scaled_by_1e3_either_way(dtype):
             gd["lights[0].power"] = gd["lights[0].power"] * s * s  # d/dpower scales as 1/s^2
             out[s] = (float(val), ravel_pytree(gd)[0])
         tol = 2e-4 if dt == np.float32 else 1e-9
-        assert out[1e-3][0] == pytest.approx(out[1e3][0], rel=tol)
-        np.testing.assert_allclose(out[1e-3][1], out[1e3][1], rtol=tol, atol=tol * float(jnp.max(jnp.abs(out[1e3][1]))))
+        assert out[1e-6][0] == pytest.approx(out[1e6][0], rel=tol)
+        np.testing.assert_allclose(out[1e-6][1], out[1e6][1], rtol=tol, atol=tol * float(jnp.max(jnp.abs(out[1e6][1]))))
