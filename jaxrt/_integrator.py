@@ -82,6 +82,10 @@ class Plan:
     # dead chunks read nothing: for renders with no varied parameter. Differentiated, it is exact
     # but slower (each read's transpose adds a whole level's cotangents per chunk).
     lazy: bool = False
+    # nothing is differentiated (set with ``lazy``): the levels stop when no ray is left alive
+    # (a ``lax.while_loop``, which reverse mode cannot differentiate) and children of weight 0
+    # are no rays (``_carries``)
+    forward_only: bool = False
     tricks: tuple[str, ...] = ()  # the active ``jaxrt._tricks`` when the plan was made (a program per set)
 
     @property
@@ -314,11 +318,11 @@ def _sample_branch(br: Branches, key, offset) -> Branches:
 
 def _carries(plan: Plan, ok, w: V3):
     """``ok`` for a child of weight ``w``: in a program that differentiates nothing
-    (``plan.lazy``) a child whose weight is exactly 0 in every channel (underflowed after many
+    (``plan.forward_only``) a child whose weight is exactly 0 in every channel (underflowed after many
     bounces inside glass, or a Fresnel factor of 0) is no ray, so the levels end when every path
     has (the while loop in :func:`trace`); the image is the same. Where parameters are
     differentiated it stays a ray: its weight's derivative need not be 0."""
-    if not plan.lazy:
+    if not plan.forward_only:
         return ok
     return ok & ((w.x != 0) | (w.y != 0) | (w.z != 0))
 
@@ -421,7 +425,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     Levels whose ray batches have the same size (all levels after the first, except in the
     exact tree) run as one loop, so compile time does not grow with ``max_depth``: a
     ``lax.while_loop`` that ends when no ray is left alive where nothing is differentiated
-    (``plan.lazy``), else a ``lax.scan`` over every level (reverse mode needs its length);
+    (``plan.forward_only``), else a ``lax.scan`` over every level (reverse mode needs its length);
     the exact tree is unrolled, its batches doubling per level. Every level after the first
     holds its live rays first and runs in chunks (``_chunked``), each placing its children in
     the next level as it goes (``_place``): a level's cost follows the rays still alive.
@@ -490,7 +494,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         for depth in range(1, plan.max_depth):
             rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
             cap, dropped = cap_after(cap), dropped + lost
-    elif plan.max_depth > 1 and plan.lazy:
+    elif plan.max_depth > 1 and plan.forward_only:
         # nothing differentiated: the levels stop when no ray is left alive (the live rays come
         # first, so ``alive[0]`` says whether there is one), and a max_depth far beyond the
         # scene's longest path costs nothing

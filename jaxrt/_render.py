@@ -102,6 +102,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         fresnel=fres, can_reflect=can_reflect, can_refract=can_refract,
         accel=resolve_accel(scene.geometry.patches, accel or "auto"),
         lazy=not varied if lazy is None else bool(lazy),  # nothing differentiated: chunks read their own rays
+        forward_only=not varied if lazy is None else bool(lazy),  # and the levels end with the last ray
         tricks=_tricks.active(),
     )
 

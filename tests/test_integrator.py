@@ -131,7 +131,8 @@ def test_render_is_lazy_unless_a_parameter_is_traced(monkeypatch):
     jaxrt.render(scene, {"glass.eta": 1.6})
     jax.make_jaxpr(lambda e: jaxrt.render(scene, {"glass.eta": e}))(1.6)  # traced: under jit, grad, vmap
     assert [p.lazy for p in seen] == [True, True, False]
-    assert dataclasses.replace(seen[1], lazy=False) == seen[2]  # lazy is the only difference
+    assert [p.forward_only for p in seen] == [True, True, False]  # the levels' while loop: forward only
+    assert dataclasses.replace(seen[1], lazy=False, forward_only=False) == seen[2]  # the only differences
 
 
 def test_chunks_without_live_rays_compute_nothing():
