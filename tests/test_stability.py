@@ -613,7 +613,9 @@ def test_scenes_scaled_by_1e6_either_way(dtype):
             params = {k: jnp.asarray(v, dt) for k, v in jaxrt.parameters(scene).items() if k in SCALED_PATHS}
             th, unravel = ravel_pytree(params)
             loss = lambda th: jnp.sum(w * jaxrt.render(scene, unravel(th), spp=1, max_depth=1, branching="tree"))
-            (val, g), j = jax.jit(lambda th: (jax.value_and_grad(loss)(th), jax.jacfwd(loss)(th)))(th)
+            # not under an outer jit: the render's own programs take the scene's arrays as
+            # arguments, so the two scales share them (compiled once)
+            (val, g), j = jax.value_and_grad(loss)(th), jax.jacfwd(loss)(th)
             assert finite(val, g, j), s
             agree(g[None], j[None], rtol=1e-4 if dt == np.float32 else 1e-9)
             gd = unravel(g)
