@@ -38,7 +38,11 @@ def refract_cos2_sq(cos1, ratio):
     ``1 - (1 - cos1^2)`` to 0 for ``cos1`` below ~3e-4 in float32, so ``eta = 1`` reflected
     everything at grazing incidence).
     """
-    ratio = _ratio(ratio)
+    return _cos2_sq(cos1, _ratio(ratio))
+
+
+def _cos2_sq(cos1, ratio):
+    """:func:`refract_cos2_sq` of a ratio already clamped."""
     return (1.0 - ratio) * (1.0 + ratio) + jnp.square(ratio * cos1)
 
 
@@ -51,7 +55,7 @@ def refract(v, n, ratio, vn=None):
     """
     vn = dot(v, n) if vn is None else vn
     ratio = _ratio(ratio)
-    k = refract_cos2_sq(vn, ratio)
+    k = _cos2_sq(vn, ratio)
     tir = k < 0
     t = scale(scale(n, vn) - v, ratio) - scale(n, safe_sqrt(k))
     return where(tir, 0.0, t), tir

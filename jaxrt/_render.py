@@ -93,6 +93,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     cap = float(DEFAULT_CAPACITY if capacity is None else capacity)
     if not (cap > 0 and np.isfinite(cap)):
         raise ValueError(f"capacity must be a positive number, got {capacity!r}")
+    forward = not varied if lazy is None else bool(lazy)  # nothing differentiated
     return Plan(
         spp=spp, sampler=sampler, max_depth=depth, branching=branching,
         capacity=cap,
@@ -101,8 +102,8 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         mirror=any(can_reflect), refract=any(can_refract),
         fresnel=fres, can_reflect=can_reflect, can_refract=can_refract,
         accel=resolve_accel(scene.geometry.patches, accel or "auto"),
-        lazy=not varied if lazy is None else bool(lazy),  # nothing differentiated: chunks read their own rays
-        forward_only=not varied if lazy is None else bool(lazy),  # and the levels end with the last ray
+        lazy=forward,  # chunks read their own rays
+        forward_only=forward,  # and the levels end with the last ray
         tricks=_tricks.active(),
     )
 

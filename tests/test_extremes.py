@@ -6,12 +6,17 @@ no ray is left alive. (Extreme parameter values, p and eta up to 1e30 included, 
 import json
 import os
 
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
 
 import jaxrt
 from jaxrt import _render as R
 from jaxrt.cli import main
+from test_stability import precision
 
 SCENE = {
     "camera": {"eye": [0, 1, 4], "look_at": [0, 0.5, 0], "up": [0, 1, 0], "fov": 40, "width": 8, "height": 6},
@@ -41,7 +46,8 @@ def test_more_samples_than_one_render_can_index_stop_before_anything_is_allocate
         jaxrt.render(big)
     path = tmp_path / "big.json"
     doc = json.loads(json.dumps(SCENE))
-    doc["camera"].update(camera), doc["render"].update(render)
+    doc["camera"].update(camera)
+    doc["render"].update(render)
     path.write_text(json.dumps(doc))
     assert main(["render", str(path), "-o", str(tmp_path / "big.exr")]) == 2
     err = capsys.readouterr().err.strip()
@@ -75,13 +81,6 @@ def test_a_max_depth_far_beyond_the_longest_path_renders_the_same_image():
 
 
 # ------------------------------------------------- a property: every allowed value gives finite numbers
-
-import hypothesis.strategies as st  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-
-from test_stability import precision  # noqa: E402
 
 
 def _log_uniform(lo, hi, extra=()):
@@ -144,9 +143,9 @@ def _program(dtype):
 
         @jax.jit
         def program(p):
-            (loss, image), g = jax.value_and_grad(f, has_aux=True)(p)
+            (_, image), g = jax.value_and_grad(f, has_aux=True)(p)
             t = {k: jnp.ones_like(v) for k, v in p.items()}
-            _, (d_loss, d_image) = jax.jvp(f, (p,), (t,))
+            _, (_, d_image) = jax.jvp(f, (p,), (t,))
             return image, g, d_image
 
         shapes = [(k, np.shape(jaxrt.parameters(sc)[k])) for k in keys]
