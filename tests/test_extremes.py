@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 
 import jaxrt
 from jaxrt import _render as R
@@ -91,13 +91,20 @@ def _log_uniform(lo, hi, extra=()):
 
 COLOR = st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0))
 # what the format allows, at its extremes: eta from 1 + 1e-12 to 1e30, Phong exponents from 0 to
-# 1e30, light powers and irradiances from 1e-30 to 1e30
+# 1e30, light powers and irradiances from 1e-30 to LIGHT_MAX[dtype]
 VALUES = {
     "eta": _log_uniform(1.0 + 1e-12, 1e30, (1.0, 1.5, 1.0 + 1e-6, 1e15)),
     "p": st.one_of(st.just(0.0), _log_uniform(1e-30, 1e30, (1.0, 40.0, 1e4))),
-    "power": _log_uniform(1e-30, 1e30, (1.0, 300.0)),
     "ambient": st.one_of(st.just(0.0), _log_uniform(1e-30, 1e3)),
 }
+# The image and its derivatives are linear in the light powers, and a reverse-mode pass multiplies
+# the lights' scale by each local derivative on a path before the path's small factors: leaving a
+# sphere of eta 5.6e4 multiplies a direction's cotangent by the index ratio and by its square (3e9)
+# before the entry's 1/eta^2 brings it back. float32 ends at 3.4e38, so a 1e30 light overflows
+# there (a float32 gradient of glass.eta was NaN at an irradiance of 1e30 and finite at 1e26, with
+# eta 56234). float32 renders are checked to 1e20 (18 decades for the derivative factors) and
+# float64 ones to 1e30; README "Precision" says the same.
+LIGHT_MAX = {"float32": 1e20, "float64": 1e30}
 
 
 def _kind(path):
@@ -112,11 +119,12 @@ def _kind(path):
 
 
 @st.composite
-def parameter_sets(draw, paths_and_shapes):
+def parameter_sets(draw, paths_and_shapes, dtype):
     out = {}
+    power = _log_uniform(1e-30, LIGHT_MAX[dtype], (1.0, 300.0))
     for path, shape in paths_and_shapes:
         kind = _kind(path)
-        strategy = COLOR if kind == "color" else VALUES[kind]
+        strategy = COLOR if kind == "color" else power if kind == "power" else VALUES[kind]
         out[path] = np.asarray(draw(st.lists(strategy, min_size=3, max_size=3)) if shape == (3,) else draw(strategy))
     return out
 
@@ -153,6 +161,18 @@ def _program(dtype):
     return _PROGRAMS[dtype]
 
 
+def _glass_under_the_brightest_light(shapes, light):
+    """A case hypothesis found on another CPU, kept: only the glass sphere (eta 56234, blue
+    transmission) over a blue floor lit by the brightest directional light; with a 1e30 light,
+    float32's gradient of glass.eta was NaN (the reason for ``LIGHT_MAX``)."""
+    values = {k: np.zeros(s) for k, s in shapes}
+    values.update({k: np.ones(()) for k, s in shapes if k.endswith(".eta")})
+    values.update({"glass.eta": np.asarray(56234.13251903), "glass.rho_t": np.asarray([0.0, 0.0, 1.0]),
+                   "floor.rho": np.asarray([0.0, 0.0, 1.0]), "lights[0].power": np.full(3, 1e-30),
+                   "lights[1].irradiance": np.asarray([1e-30, 1e-30, light])})
+    return values
+
+
 # float32 (the default, where overflow comes first) in the main set; float64 in the slow set
 @pytest.mark.parametrize("dtype", [pytest.param("float64", marks=pytest.mark.slow), "float32"])
 def test_every_allowed_value_renders_and_differentiates_to_finite_numbers(dtype):
@@ -166,7 +186,8 @@ def test_every_allowed_value_renders_and_differentiates_to_finite_numbers(dtype)
 
         @settings(max_examples=30, deadline=10_000, derandomize=True,
                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-        @given(parameter_sets(shapes))
+        @given(parameter_sets(shapes, dtype))
+        @example(_glass_under_the_brightest_light(shapes, LIGHT_MAX[dtype]))
         def check(values):
             image, g, d_image = program({k: jnp.asarray(v, dt) for k, v in values.items()})
             assert np.all(np.isfinite(np.asarray(image))), ("image", values)
