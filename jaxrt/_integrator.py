@@ -3,13 +3,13 @@
 A *level* is a batch of rays with the same number of bounces behind them. Each level is
 intersected, shaded (its local terms are added, times the path weight, to the pixel sample
 the ray belongs to) and turned into the next level's rays: mirror rays with weight
-``w_r`` and refracted rays with weight ``w_t``. Levels whose batches have the same size (all
-after the first, except in the exact tree) run as one ``lax.scan`` (:func:`trace`), so compile
-time does not grow with ``max_depth``; the exact tree is unrolled, its batches doubling per
-level. Each level is rematerialized in reverse mode (``jax.checkpoint``), so memory holds one
+``w_r`` and refracted rays with weight ``w_t``. Every level but the last (the camera's
+included, its rays in the slots of a level) runs as the body of one loop (:func:`trace`), so
+compile time does not grow with ``max_depth``; the exact tree is unrolled, its batches doubling
+per level. Each level is rematerialized in reverse mode (``jax.checkpoint``), so memory holds one
 level's intermediates at a time.
 
-Every level after the first is *compacted* (its live rays first, in order: ``_compact``) and
+Every level's rays are *compacted* (its live rays first, in order: ``_compact``) and
 run in chunks, a ``lax.scan`` whose chunks without a live ray take a ``lax.cond`` branch that
 computes nothing (``_chunked``): a level costs in proportion to the rays still alive, not to
 its slots. (Rays die where they escape to the background or meet a material that neither
@@ -422,12 +422,12 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     different sizes share one compiled program). ``offset`` is the global index of the batch's first camera sample (for tiles and shards),
     so random choices depend only on the sample, not on how the image is split.
 
-    Levels whose ray batches have the same size (all levels after the first, except in the
-    exact tree) run as one loop, so compile time does not grow with ``max_depth``: a
-    ``lax.while_loop`` that ends when no ray is left alive where nothing is differentiated
+    Levels whose ray batches have the same size (all but the last, the camera's in the slots of
+    a level, except in the exact tree) run as one loop, so compile time does not grow with
+    ``max_depth``: a ``lax.while_loop`` that ends when no ray is left alive where nothing is differentiated
     (``plan.forward_only``), else a ``lax.scan`` over every level (reverse mode needs its length);
-    the exact tree is unrolled, its batches doubling per level. Every level after the first
-    holds its live rays first and runs in chunks (``_chunked``), each placing its children in
+    the exact tree is unrolled, its batches doubling per level. Every level holds its live rays
+    first and runs in chunks (``_chunked``), each placing its children in
     the next level as it goes (``_place``): a level's cost follows the rays still alive.
     """
     n0 = rays.alive.shape[0]
@@ -455,14 +455,19 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
 
     zero = tangent_zero(params)
 
-    def level(rays, cap, radiance, depth, key, last, first=False):
-        body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, 0.0 if first else e, e,
+    def level(rays, cap, radiance, depth, key, last, first=False, room=0):
+        """One level; ``first``: the camera's (no offset from the origin: True, False, or traced
+        where the camera's level runs in the loop with the others); ``room``: the fewest slots
+        of the next level (the loop's, where the camera's rays outnumber a level's capacity)."""
+        tmin = (lambda e: 0.0) if first is True else (lambda e: e) if first is False else \
+            (lambda e: select(first, jnp.zeros_like(e), e))
+        body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, tmin(e), e,
                                                 plan.max_depth if last else 0, k)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
         nxt = cap_after(cap)
-        size = slots(nxt)
+        size = max(slots(nxt), room)
         pick = lambda br: _pick(plan, br, jax.random.fold_in(key, 1_000_003 + depth), offset)
-        if not (first or chunk is None or rays.alive.shape[0] <= chunk):
+        if not (first is True or chunk is None or rays.alive.shape[0] <= chunk):
             # the scan's carry, differentiable after its first live chunk anyway: instantiated,
             # the scan is linearized once
             placed = plan.lazy and not last  # each chunk places its children (``_chunked``)
@@ -478,7 +483,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         else:
             contrib, children = run(rays)
             # the camera batch is in sample order (``rays.sample == arange``): a plain add, no scatter
-            radiance = radiance + contrib if first else radiance.map(lambda r, c: r.at[rays.sample].add(c), contrib)
+            radiance = radiance + contrib if first is True else radiance.map(lambda r, c: r.at[rays.sample].add(c), contrib)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype)
         rays, lost = _compact(pick(children), nxt, size)
@@ -487,14 +492,27 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     branches = plan.mirror or plan.refract
     if plan.max_depth == 0 or not branches:
         return level(rays, n0, radiance, 0, key, True, first=True)[1], dropped
-    rays, radiance, lost = level(rays, n0, radiance, 0, key, False, first=True)
-    cap = cap_after(n0)
-    dropped = dropped + lost
-    if plan.branching == "tree" and both:
+    if plan.branching == "tree" and both:  # batches doubling per level: unrolled
+        rays, radiance, lost = level(rays, n0, radiance, 0, key, False, first=True)
+        cap, dropped = cap_after(n0), dropped + lost
         for depth in range(1, plan.max_depth):
             rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
             cap, dropped = cap_after(cap), dropped + lost
-    elif plan.max_depth > 1 and plan.forward_only:
+        return level(rays, cap, radiance, plan.max_depth, key, True)[1], dropped
+    # The camera's level runs in the loop with the levels after it (one copy of the level's
+    # code to compile, not two: the compile time of the bundled scene's gradient 10.3 -> 7.2 s,
+    # the same run time), its rays in the slots of a level. The last level, which makes no
+    # children, runs after the loop (in the loop, the children it would make and drop cost
+    # 20-30% of the run time and saved no compile time).
+    cap = cap_after(n0)
+    room = max(slots(cap), n0)  # a wavefront capacity below 1 keeps fewer rays than the camera's
+    rays = _pad(jax.tree.map(lambda a: jnp.broadcast_to(a, (n0,) + a.shape[1:]), rays), room)
+
+    def next_level(depth, rays, radiance, dropped):
+        rays, radiance, lost = level(rays, cap, radiance, depth, key, False, first=depth == 0, room=room)
+        return rays, radiance, dropped + lost
+
+    if plan.forward_only:
         # nothing differentiated: the levels stop when no ray is left alive (the live rays come
         # first, so ``alive[0]`` says whether there is one), and a max_depth far beyond the
         # scene's longest path costs nothing
@@ -502,46 +520,44 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             depth, rays = carry[0], carry[1]
             return (depth < plan.max_depth) & rays.alive[0]
 
-        def next_level(carry):
-            depth, rays, radiance, dropped = carry
-            rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
-            return depth + 1, rays, radiance, dropped + lost
+        def step(carry):
+            return carry[0] + 1, *next_level(*carry)
 
-        _, rays, radiance, dropped = jax.lax.while_loop(more, next_level, (jnp.int32(1), rays, radiance, dropped))
-    elif plan.max_depth > 1:  # levels 1 .. max_depth-1 make children; level max_depth does not
+        _, rays, radiance, dropped = jax.lax.while_loop(more, step, (jnp.int32(0), rays, radiance, dropped))
+    else:
         rays, radiance = _differentiable_carry(plan, mats, zero, rays, radiance)
 
-        def step(carry, depth):
-            rays, radiance, dropped = carry
-            rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
-            return (rays, radiance, dropped + lost), None
+        def scan_step(carry, depth):
+            return next_level(depth, *carry), None
 
-        (rays, radiance, dropped), _ = jax.lax.scan(step, (rays, radiance, dropped), jnp.arange(1, plan.max_depth))
+        (rays, radiance, dropped), _ = jax.lax.scan(scan_step, (rays, radiance, dropped), jnp.arange(plan.max_depth))
     radiance = level(rays, cap, radiance, plan.max_depth, key, True)[1]
     return radiance, dropped
 
 
 def _differentiable_carry(plan: Plan, mats: Materials, zero, rays: Rays, radiance: V3):
-    """The scan over levels' carry with the tangents it will have after one level anyway.
+    """The loop over levels' carry, given the camera's rays, with the tangents it will have after
+    one level anyway.
 
     ``lax.scan`` finds which carries have a nonzero tangent by a fixed point: a carry that
     enters with a symbolic-zero tangent and leaves the body with a nonzero one makes it
-    linearize the whole level program again (everything nested in it included). After level 0
-    two carries can be such: the radiance (level 0's shading need not depend on a
-    differentiated parameter, the mirrored and refracted light does) and the rays' origins,
-    which move from level 1 on wherever a refracting material's ``eta`` is differentiated
-    (refraction bends the rays it makes). Both are made differentiable here with
-    :func:`~jaxrt._math.tangent_zero` (exact zeros), so the level program is linearized once.
-    ``zero``: ``tangent_zero`` of all the parameters. The origins take the tangent of the
-    refracting materials' ``eta`` only: where only reflectances are differentiated, the
-    geometry keeps its symbolic-zero tangent and the program computes no derivative of hit
-    points.
+    linearize the whole level program again (everything nested in it included). The camera's
+    rays and the zero radiance have no tangent; after one level the radiance has one (the
+    shading), the path weights have the tangents of the materials' ``rho_r``, ``rho_t`` and
+    ``eta`` (Fresnel), and the origins and directions move wherever a refracting material's
+    ``eta`` is differentiated (refraction bends the rays it makes). Each is made differentiable
+    here with :func:`~jaxrt._math.tangent_zero` (exact zeros), so the level program is
+    linearized once. ``zero``: ``tangent_zero`` of all the parameters. Where only the local
+    terms' parameters are differentiated, the weights and the geometry keep their symbolic-zero
+    tangents and the program computes no derivative of them.
     """
     radiance = radiance.map(lambda r: r + zero)
+    weights = tangent_zero([mats.rho_r, mats.rho_t] + ([mats.eta] if plan.uses_fresnel else []))
+    rays = rays._replace(w=rays.w.map(lambda a: a + weights))
     bends = np.flatnonzero(plan.can_refract) if plan.refract else np.zeros((0,), int)
     if bends.size:
         moved = tangent_zero([mats.eta[int(i)] for i in bends])
-        rays = rays._replace(o=rays.o.map(lambda a: a + moved))
+        rays = rays._replace(o=rays.o.map(lambda a: a + moved), d=rays.d.map(lambda a: a + moved))
     return rays, radiance
 
 
