@@ -44,10 +44,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from . import _materials
 from ._materials import Materials
-from ._math import V3, SymbolicZero, dot, normalize, select, take, tangent_zero, uniform_at, where
+from ._math import V3, dot, normalize, select, take, tangent_zero, uniform_at, where
 from ._tricks import computed, derivative_in_memory
 from ._tricks import move as move_tangent
 from ._optics import refract

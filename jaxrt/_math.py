@@ -12,7 +12,6 @@ import operator
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero
 
 
 @jax.tree_util.register_pytree_node_class
