@@ -546,7 +546,7 @@ def test_render_grid_matches_finite_differences(camera, light):
     err = np.asarray(jnp.abs(fd - g) / (1 + jnp.abs(g)))
     names = {int(i): k for k, v in grid.unravel(jnp.arange(pts.shape[1], dtype=jnp.float64)).items()
              for i in np.atleast_1d(np.asarray(v))}
-    bad = sorted({(int(a), names[int(b)]) for a, b in np.argwhere(err > 3e-6)})
+    bad = sorted({(int(a), names[int(b)]) for a, b in np.argwhere(~(err <= 3e-6))})  # NaN disagrees too
     assert not bad, f"(grid point, parameter) disagreeing with central differences: {bad[:10]}"
 
 
