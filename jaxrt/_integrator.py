@@ -460,8 +460,9 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         """One level; ``first``: the camera's (no offset from the origin: True, False, or traced
         where the camera's level runs in the loop with the others); ``room``: the fewest slots
         of the next level (the loop's, where the camera's rays outnumber a level's capacity)."""
-        tmin = (lambda e: 0.0) if first is True else (lambda e: e) if first is False else \
-            (lambda e: select(first, jnp.zeros_like(e), e))
+        def tmin(e):
+            return 0.0 if first is True else e if first is False else select(first, jnp.zeros_like(e), e)
+
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, tmin(e), e,
                                                 plan.max_depth if last else 0, k)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))

@@ -229,7 +229,7 @@ def test_the_bundled_scene_renders_and_differentiates_the_same_without_the_trick
     """The default scene (Phong plastic, glass sphere, mirror floor) at a small size, in float64:
     the image and the loss gradient w.r.t. the four fitted parameters equal, to rounding, with
     every trick and with none (one program each way; forward mode: the glass scene's test)."""
-    scene = _scene("default", 24, 18, 1, 2)  # depth 2: every kind of level (camera, loop, last)
+    scene = _scene("default", 24, 18, 1, 2)  # depth 2: the loop over levels (the camera's in it) and the last level
     keys = ("plastic.rho", "plastic.rho_s", "plastic.p", "glass.eta")
     tricked, plain = _both_ways(scene, keys, forward_mode=False)
     _assert_equal_to_rounding(tricked, plain, keys)
