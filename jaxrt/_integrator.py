@@ -88,6 +88,9 @@ class Plan:
     # are no rays (``_carries``)
     forward_only: bool = False
     tricks: tuple[str, ...] = ()  # the active ``jaxrt._tricks`` when the plan was made (a program per set)
+    # the scene's textured fields (``jaxrt._texture.Texture``): looked up at the hits' texture
+    # coordinates, which only a plan with textures computes
+    textures: tuple = ()
 
     @property
     def uses_fresnel(self) -> bool:
@@ -118,14 +121,14 @@ class Branches(NamedTuple):
 def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key):
     """Shade one level; return its contribution per ray and the candidate children."""
     hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel)
-    surf = surface(scene.geometry, hit, rays.o, rays.d)
+    surf = surface(scene.geometry, hit, rays.o, rays.d, texcoords=bool(plan.textures))
     missed = hit.kind == MISS
     v = -rays.d
     inside = dot(surf.ng, rays.d) > 0  # the ray arrives from the shape's inside
     sign = select(inside, -1.0, 1.0)
     ng = surf.ng * sign
     n = where(dot(surf.ns, ng) < 0, -surf.ns, surf.ns)
-    at = _materials.at_hits(plan, mats, surf.material)
+    at = _materials.at_hits(plan, mats, surf.material, surf.uv)
     local = _materials.local(plan, scene, at, params, surf, n, v, eps)
     radiance = where(missed, V3.of(params["background"]), local)
     contrib = where(rays.alive, rays.w * radiance, 0.0)
@@ -554,7 +557,8 @@ def _differentiable_carry(plan: Plan, mats: Materials, zero, rays: Rays, radianc
     tangents and the program computes no derivative of them.
     """
     radiance = radiance.map(lambda r: r + zero)
-    weights = tangent_zero([mats.rho_r, mats.rho_t] + ([mats.eta] if plan.uses_fresnel else []))
+    textured = [a for t, a in zip(plan.textures, mats.textures) if t.field in ("rho_r", "rho_t")]
+    weights = tangent_zero([mats.rho_r, mats.rho_t] + textured + ([mats.eta] if plan.uses_fresnel else []))
     rays = rays._replace(w=rays.w.map(lambda a: a + weights))
     bends = np.flatnonzero(plan.can_refract) if plan.refract else np.zeros((0,), int)
     if bends.size:

@@ -1,18 +1,19 @@
 """Materials: the fields of a material, their per-scene tables, the lookup at a hit, the local
 shading terms there (ambient, Lambert, Phong, with shadow rays) and the Fresnel weight of its
-child rays. The integrator (:mod:`jaxrt._integrator`) calls these; a texture lookup goes in
-:func:`at_hits`.
+child rays. The integrator (:mod:`jaxrt._integrator`) calls these. A textured colour field
+(:mod:`jaxrt._texture`) is looked up at the hits' texture coordinates in :func:`at_hits`.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 import numpy as np
 
-from . import _lights, _shading
-from ._math import V3, select, take
+from . import _lights, _shading, _texture
+from ._math import V3, select, take, where
+from ._texture import Texture
 from ._optics import fresnel_exact, fresnel_schlick
 from ._tricks import computed
 from .geometry import occluded
@@ -34,35 +35,53 @@ class Materials(NamedTuple):
     rho_r: V3
     rho_t: V3
     eta: tuple
+    # the texels (H, W, 3) of each textured field, in the order of ``plan.textures``
+    # (:class:`~jaxrt._texture.Texture`); their rows in the tables above are 0. ``None`` at the hits.
+    textures: Optional[tuple] = ()
 
 
-def table(names, params, dtype) -> Materials:
+def table(names, params, dtype, textures: tuple[Texture, ...] = ()) -> Materials:
     """The materials ``names`` (a scene's, in id order) from the parameters ``params`` (paths
     ``name.field``), row by row: a material's parameter that is not differentiated keeps a
     symbolic-zero tangent, and the reverse pass sums cotangents only for the rows that are. No
-    materials (no shapes): one inert row keeps the lookups valid."""
+    materials (no shapes): one inert row keeps the lookups valid. ``textures``: the scene's
+    textured fields (:class:`~jaxrt._texture.Texture`), whose parameters are texel arrays."""
     if not names:
         z = jnp.zeros((1,), dtype)
         z3 = V3(z, z, z)
         return Materials(z3, z3, z + 1, z3, z3, z + 1)
-    get = lambda f: tuple(jnp.asarray(params[f"{m}.{f}"]) for m in names)
+    textured = {(t.material, t.field) for t in textures}
+    zero = jnp.zeros((3,), dtype)
+    get = lambda f: tuple(zero if (i, f) in textured else jnp.asarray(params[f"{m}.{f}"]) for i, m in enumerate(names))
     rgb = lambda f: V3(*(tuple(r[c] for r in get(f)) for c in range(3)))
-    return Materials(rgb("rho"), rgb("rho_s"), get("p"), rgb("rho_r"), rgb("rho_t"), get("eta"))
+    tex = tuple(jnp.asarray(params[f"{names[t.material]}.{t.field}"]) for t in textures)
+    return Materials(rgb("rho"), rgb("rho_s"), get("p"), rgb("rho_r"), rgb("rho_t"), get("eta"), tex)
 
 
-def at_hits(plan, mats: Materials, m) -> Materials:
+def at_hits(plan, mats: Materials, m, uv=None) -> Materials:
     """The material parameters of each ray's hit (material ids ``m``; the fields the plan uses,
     the others ``None``), read once per level into memory (``computed``): every shading term of
-    every channel reads them, and the fusions that would each recompute the lookup stop at them."""
+    every channel reads them, and the fusions that would each recompute the lookup stop at them.
+    A textured field is its texture at the hits' texture coordinates ``uv`` (``Surface.uv``)
+    where the hit's material is the textured one."""
     branch = plan.mirror or plan.refract
-    return computed(lambda mats, m: Materials(
-        rho=take(mats.rho, m) if plan.ambient or plan.diffuse else None,
-        rho_s=take(mats.rho_s, m) if plan.phong else None,
-        p=take(mats.p, m) if plan.phong else None,
-        rho_r=take(mats.rho_r, m) if branch and plan.mirror else None,
-        rho_t=take(mats.rho_t, m) if branch and plan.refract else None,
-        eta=take(mats.eta, m) if branch else None,
-    ), mats, m)
+
+    def lookup(mats, m, uv):
+        out = dict(
+            rho=take(mats.rho, m) if plan.ambient or plan.diffuse else None,
+            rho_s=take(mats.rho_s, m) if plan.phong else None,
+            p=take(mats.p, m) if plan.phong else None,
+            rho_r=take(mats.rho_r, m) if branch and plan.mirror else None,
+            rho_t=take(mats.rho_t, m) if branch and plan.refract else None,
+            eta=take(mats.eta, m) if branch else None,
+        )
+        for t, texels in zip(plan.textures, mats.textures):
+            if out[t.field] is not None:
+                value = _texture.lookup(texels, *uv) * V3(*t.scale)
+                out[t.field] = where(m == t.material, value, out[t.field])
+        return Materials(**out, textures=None)
+
+    return computed(lookup, mats, m, uv)
 
 
 def local(plan, scene, at: Materials, params, surf, n, v, eps) -> V3:

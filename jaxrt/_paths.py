@@ -1,5 +1,5 @@
 """Parameter paths: ``"floor.rho"``, ``"floor.rho[1]"`` (one channel of a colour), ``"glass.eta"``,
-``"lights[0].power"``, ``"ambient"``; the one parser that ``render``'s overrides and ``fitting``
+``"lights[0].power"``, ``"ambient"``, ``"wood.rho"`` (a texture: every texel, shape (H, W, 3)); the one parser that ``render``'s overrides and ``fitting``
 use."""
 
 from __future__ import annotations
@@ -33,6 +33,9 @@ def parse_path(path: str, params: Mapping[str, Any]) -> tuple[str, Optional[int]
         return base, None
     if np.ndim(params[base]) == 0:
         raise PathError(f"parameter {base!r} is a number; it has no channel [{channel}]")
+    if np.ndim(params[base]) > 1:
+        raise PathError(f"parameter {base!r} is a texture of shape {np.shape(params[base])}: its path names "
+                        f"every texel at once, so it has no channel [{channel}]")
     if int(channel) > 2:
         raise PathError(f"parameter {path!r}: channel must be 0, 1 or 2")
     return base, int(channel)

@@ -105,6 +105,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         lazy=forward,  # chunks read their own rays
         forward_only=forward,  # and the levels end with the last ray
         tricks=_tricks.active(),
+        textures=scene.textures,
     )
 
 
@@ -129,7 +130,7 @@ def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
     rays = Rays(o, d, V3(one, one, one), jnp.arange(n, dtype=jnp.int32), jnp.ones((n,), bool))
     offset = row0 * cam.width * plan.spp
     eps = jnp.asarray(scene.epsilon, dtype)
-    radiance, dropped = trace(plan, scene, _materials.table(scene.materials, params, dtype), params, rays,
+    radiance, dropped = trace(plan, scene, _materials.table(scene.materials, params, dtype, plan.textures), params, rays,
                               jax.random.fold_in(key, 1), eps, offset)
     # the mean over each pixel's samples per channel, then (rows, width, 3): the samples' radiance
     # never exists as an (N, 3) array

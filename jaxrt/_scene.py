@@ -18,14 +18,17 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import SceneError
+from ._texture import Texture, read_texture
 from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
-from .geometry._patch import accelerate
+from .geometry._patch import accelerate, with_texcoords
 from .geometry._mesh import load_mesh
 
 from ._materials import COLOR_FIELDS, FRESNEL
 from ._materials import FIELDS as MATERIAL_FIELDS
 SAMPLERS = ("center", "grid", "stratified", "random")
+# the texture coordinates of a patch's v0, v0 + e1, v0 + e2: a quad's (s, t), a triangle's default
+DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,8 @@ class Scene(eqx.Module):
     fresnel: tuple[str, ...] = eqx.field(static=True)
     settings: Settings = eqx.field(static=True)
     file: Optional[str] = eqx.field(static=True, default=None)
+    # the textured colour fields (their texels are the parameters ``name.field``, (H, W, 3))
+    textures: tuple[Texture, ...] = eqx.field(static=True, default=())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -117,14 +122,16 @@ class _Loader:
             "ambient": r.color(doc.get("ambient", 0.0), "ambient"),
             "background": r.color(doc.get("background", 0.0), "background"),
         }
-        names, fresnel = self.materials(doc.get("materials", {}), params)
+        names, fresnel, textures = self.materials(doc.get("materials", {}), params)
         index = {name: i for i, name in enumerate(names)}
-        spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index)
+        spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index,
+                                                       {names[t.material] for t in textures})
         lights = self.lights(doc.get("lights", []), params)
         points.append(np.asarray(camera.eye)[None])
         settings = self.settings(doc.get("render", {}), np.concatenate([np.reshape(p, (-1, 3)) for p in points]))
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
-                     epsilon=np.asarray(settings.epsilon), materials=names, fresnel=fresnel, settings=settings, file=r.file)
+                     epsilon=np.asarray(settings.epsilon), materials=names, fresnel=fresnel, settings=settings, file=r.file,
+                     textures=textures)
 
     def camera(self, c: Any) -> Camera:
         r = self.r
@@ -167,11 +174,11 @@ class _Loader:
             epsilon = 2e-4 * scale * float(np.linalg.norm(half / scale)) if scale > 0 else 1e-4
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
-    def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...], tuple[Texture, ...]]:
         r = self.r
         if not isinstance(mats, dict):
             raise r.fail("materials", "expected an object from material names to materials")
-        names, fresnel = [], []
+        names, fresnel, textures = [], [], []
         for name, m in mats.items():
             if not isinstance(name, str):
                 raise r.fail("materials", f"material names must be strings, got {name!r}")
@@ -182,21 +189,28 @@ class _Loader:
                 raise r.fail(field, "a material name must be non-empty and contain no '.', '[' or ']'")
             m = r.object(m, field, MATERIAL_FIELDS + ("fresnel",))
             for key in COLOR_FIELDS:
-                params[f"{name}.{key}"] = r.color(m.get(key, 0.0), f"{field}.{key}")
+                value = m.get(key, 0.0)
+                if isinstance(value, dict):
+                    params[f"{name}.{key}"], scale = read_texture(r, value, f"{field}.{key}", self.base_dir)
+                    textures.append(Texture(len(names), key, scale))
+                else:
+                    params[f"{name}.{key}"] = r.color(value, f"{field}.{key}")
             params[f"{name}.p"] = np.asarray(r.number(m.get("p", 1.0), f"{field}.p", gt=0))
             params[f"{name}.eta"] = np.asarray(r.number(m.get("eta", 1.0), f"{field}.eta", gt=0))
             default = "exact" if "eta" in m else "none"
             fresnel.append(r.string(m.get("fresnel", default), f"{field}.fresnel", FRESNEL))
             names.append(name)
-        return tuple(names), tuple(fresnel)
+        return tuple(names), tuple(fresnel), tuple(textures)
 
-    def shapes(self, shapes: Any, index: dict[str, int]):
+    def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset()):
+        """The shapes as arrays per kind; ``textured``: the names of the textured materials (their
+        shapes need texture coordinates, and the patches carry them where any exists)."""
         r = self.r
         if not isinstance(shapes, list):
             raise r.fail("shapes", "expected a list of shapes")
         sph = {"center": [], "radius": [], "material": []}
         pln = {"point": [], "normal": [], "material": []}
-        pat = {"v0": [], "e1": [], "e2": [], "normals": [], "quad": [], "material": []}
+        pat = {"v0": [], "e1": [], "e2": [], "normals": [], "quad": [], "material": [], "uv": []}
         points = []
         keys = {
             "sphere": ("center", "radius"),
@@ -214,13 +228,18 @@ class _Loader:
                 raise r.fail(f"{field}.type", "missing required field")
             allowed = ("type", "material") + keys[kind]
             if kind == "mesh":
-                allowed += ("file", "vertices", "faces", "transform", "smooth")
+                allowed += ("file", "vertices", "faces", "transform", "smooth", "uv")
+            if kind == "triangle":
+                allowed += ("uv",)
             s = r.object(s, field, allowed, required=("type", "material") + keys[kind])
             mname = r.string(s["material"], f"{field}.material")
             if mname not in index:
                 known = ", ".join(index) or "none defined"
                 raise r.fail(f"{field}.material", f"unknown material {mname!r} (known: {known})")
             mat = index[mname]
+            if kind == "plane" and mname in textured:
+                raise r.fail(field, f"material {mname!r} is textured, and a plane has no texture coordinates "
+                                    "(use a quad)")
             if kind == "sphere":
                 c = r.vector(s["center"], f"{field}.center")
                 rad = r.number(s["radius"], f"{field}.radius", gt=0)
@@ -257,12 +276,21 @@ class _Loader:
                     what = "edge1 and edge2 are parallel" if kind == "quad" else "the vertices are collinear"
                     raise r.fail(field, f"degenerate {kind}: {what}, so it has no area and no normal")
                 points += corners
+                uv = DEFAULT_UV
+                if "uv" in s:
+                    uv = r.array(s["uv"], f"{field}.uv", 2)
+                    if len(uv) != 3:
+                        raise r.fail(f"{field}.uv", f"expected three [u, v] pairs (one per vertex), got {len(uv)}")
                 self._add_patches(pat, v0[None], e1[None], e2[None], np.repeat((n / ln)[None, None], 3, 1),
-                                  kind == "quad", mat)
+                                  kind == "quad", mat, uv[None])
             else:
-                v, f, normals = load_mesh(s, field, r, self.base_dir)
+                v, f, normals, uv = load_mesh(s, field, r, self.base_dir)
+                if uv is None and mname in textured:
+                    raise r.fail(field, f"material {mname!r} is textured but the mesh has no texture coordinates "
+                                        "(give 'uv', or a mesh file with them)")
                 a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-                self._add_patches(pat, a, b - a, c - a, normals, False, mat)
+                self._add_patches(pat, a, b - a, c - a, normals, False, mat,
+                                  uv[f] if uv is not None else np.zeros((len(f), 3, 2)))
                 points += [v.min(0), v.max(0)]
         spheres = planes = patches = None
         if sph["radius"]:
@@ -272,14 +300,16 @@ class _Loader:
         if pat["material"]:
             patches = Patches(*(np.concatenate(pat[k]) for k in ("v0", "e1", "e2", "normals")),
                               np.concatenate(pat["quad"]), np.concatenate(pat["material"]).astype(np.int32))
+            if textured:  # only a scene with textures carries texture coordinates
+                patches = with_texcoords(patches, np.concatenate(pat["uv"]))
             patches = accelerate(patches)  # BVH and Embree key, built once here
         return spheres, planes, patches, points
 
     @staticmethod
-    def _add_patches(pat, v0, e1, e2, normals, quad, mat):
+    def _add_patches(pat, v0, e1, e2, normals, quad, mat, uv):
         n = len(v0)
         pat["v0"].append(v0), pat["e1"].append(e1), pat["e2"].append(e2), pat["normals"].append(normals)
-        pat["quad"].append(np.full(n, quad)), pat["material"].append(np.full(n, mat))
+        pat["quad"].append(np.full(n, quad)), pat["material"].append(np.full(n, mat)), pat["uv"].append(uv)
 
     def lights(self, lights: Any, params: dict) -> Lights:
         r = self.r

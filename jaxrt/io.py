@@ -99,7 +99,9 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 
         a = np.asarray(skimage.io.imread(path))
         if a.ndim == 2:
-            a = np.repeat(a[..., None], 3, axis=2)
+            a = a[..., None]
+        if a.shape[2] < 3:  # greyscale (and alpha): r = g = b
+            a = np.repeat(a[..., :1], 3, axis=2)
         a = a[..., :3]
         scale = 65535.0 if a.dtype == np.uint16 else 255.0
         return srgb_decode(a / scale).astype(np.float32)

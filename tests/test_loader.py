@@ -57,6 +57,11 @@ def _write_mesh(folder):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     trimesh.Trimesh(v, f, process=False).export(folder / "tet.obj")
+    # textures that are not: a PNG that is text, an EXR with a negative texel
+    (folder / "text.png").write_text("not an image")
+    neg = np.ones((2, 3, 3), np.float32)
+    neg[1, 2, 0] = -0.5
+    jaxrt.save_image(folder / "neg.exr", neg)
 
 
 @pytest.fixture
@@ -293,6 +298,34 @@ ERRORS = [
     (("shapes", 3), {"type": "quad", "corner": [1e308, 0, 0], "edge1": [1e308, 0, 0], "edge2": [0, 1, 0],
                      "material": "glass"}, "shapes[3]", "overflow"),
     (("shapes", 4, "vertices"), [[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]], "shapes[4]", "overflow"),
+    # textures (the format's "Textures")
+    (("materials", "lacquer", "rho"), {"texture": "missing.png"}, "materials.lacquer.rho.texture", "no such file"),
+    (("materials", "lacquer", "rho"), {"texture": "wood.jpg"}, "materials.lacquer.rho.texture",
+     "unsupported texture type '.jpg'"),
+    (("materials", "lacquer", "rho"), {"texture": "text.png"}, "materials.lacquer.rho.texture", "cannot read"),
+    (("materials", "lacquer", "rho"), {"texture": "neg.exr"}, "materials.lacquer.rho.texture",
+     "texel at row 1, column 2 (channel 0) is -0.5"),
+    (("materials", "lacquer", "rho"), {"texture": 3}, "materials.lacquer.rho.texture", "expected an image file name"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 0, "height": 2}}, "materials.lacquer.rho.texture.width",
+     "must be >= 1"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 2, "height": 2, "value": -1}},
+     "materials.lacquer.rho.texture.value", "must be >= 0"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 2, "height": 2, "colour": 1}},
+     "materials.lacquer.rho.texture.colour", "unknown field"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 10**5, "height": 10**5}}, "materials.lacquer.rho.texture",
+     "more than this renderer holds"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 2, "height": 2}, "scale": [1, -1, 1]},
+     "materials.lacquer.rho.scale[1]", "must be >= 0"),
+    (("materials", "lacquer", "rho"), {"texture": {"width": 2, "height": 2}, "wrap": "clamp"},
+     "materials.lacquer.rho.wrap", "unknown field"),
+    (("materials", "lacquer", "rho"), {"scale": 2}, "materials.lacquer.rho.texture", "missing required field"),
+    (("materials", "floor", "rho"), {"texture": {"width": 2, "height": 2}}, "shapes[0]",
+     "a plane has no texture coordinates (use a quad)"),
+    (("materials", "plastic", "rho_s"), {"texture": {"width": 2, "height": 2}}, "shapes[5]",
+     "material 'plastic' is textured but the mesh has no texture coordinates"),
+    (("shapes", 5, "uv"), [[0, 0]], "shapes[5].uv", "expected one [u, v] per vertex (4), got 1"),
+    (("shapes", 4, "uv"), [[0, 0], [1, 0]], "shapes[4].uv", "expected three [u, v] pairs"),
+    (("shapes", 4, "uv"), [[0, 0], [1, 0], [0, "1"]], "shapes[4].uv[2][1]", "expected a number"),
 ]
 
 
@@ -342,13 +375,13 @@ def test_every_raise_in_the_loader_is_reached(scene_dir):
     import inspect
     import sys
 
-    from jaxrt import _scene, _validate
+    from jaxrt import _scene, _texture, _validate
     from jaxrt.geometry import _mesh
 
     (scene_dir / "garbage.ply").write_text("not a mesh")
     (scene_dir / "empty.obj").write_text("# nothing")
     trimesh.PointCloud([[0, 0, 0], [1, 0, 0]]).export(scene_dir / "points.ply")
-    files = {inspect.getsourcefile(m): m for m in (_scene, _validate, _mesh)}
+    files = {inspect.getsourcefile(m): m for m in (_scene, _validate, _mesh, _texture)}
     hit = set()
 
     def tracer(frame, event, arg):

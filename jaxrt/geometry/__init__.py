@@ -57,6 +57,7 @@ class Surface(NamedTuple):
     ng: V3  # geometric normal, outward (the shape's outside)
     ns: V3  # shading normal, not yet turned to the ray
     material: Int[Array, " N"]
+    uv: Optional[tuple] = None  # ``(u, v)``, each (N,): texture coordinates, where asked for
 
 
 def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
@@ -134,18 +135,19 @@ def _blocked(geom: Geometry, o: V3, d: V3, tmin, tmax, accel: str):
     return blocked
 
 
-def surface(geom: Geometry, hit: Hit, o, d) -> Surface:
-    """Rebuild the hit differentiably from the chosen primitive.
+def surface(geom: Geometry, hit: Hit, o, d, texcoords: bool = False) -> Surface:
+    """Rebuild the hit differentiably from the chosen primitive; with ``texcoords``, its texture
+    coordinates too (``Surface.uv``; only scenes with textures ask, the others trace no UV code).
 
     Each kind is evaluated only on the rays that chose it; the others see a probe ray that
     meets that kind's primitive head-on, so no branch computes with garbage (whose NaN or
     inf would poison the gradient through ``where``).
     """
     # computed into memory once (``computed``): every shading term reads the frame
-    return computed(_surface, geom, hit, as_v3(o), as_v3(d))
+    return computed(lambda g, h, o, d: _surface(g, h, o, d, texcoords), geom, hit, as_v3(o), as_v3(d))
 
 
-def _surface(geom: Geometry, hit: Hit, o: V3, d: V3) -> Surface:
+def _surface(geom: Geometry, hit: Hit, o: V3, d: V3, texcoords: bool = False) -> Surface:
     o, d = _full(o, d)
     n = o.shape[0]
     t = jnp.zeros((n,), o.dtype)
@@ -156,21 +158,29 @@ def _surface(geom: Geometry, hit: Hit, o: V3, d: V3) -> Surface:
     def pick(sel, o, d, po, pd):
         return where(sel, o, jax.lax.stop_gradient(po)), where(sel, d, jax.lax.stop_gradient(pd))
 
-    def put(sel, tk, gk, sk, mk):
-        nonlocal t, ng, ns, mat, first
+    uv = None
+
+    def put(sel, tk, gk, sk, mk, uvk):
+        nonlocal t, ng, ns, mat, uv, first
         if first:  # the first kind fills every slot (the others overwrite theirs)
-            t, ng, ns, mat, first = tk, gk, sk, mk, False
+            t, ng, ns, mat, uv, first = tk, gk, sk, mk, uvk, False
         else:
             t, ng, ns, mat = select(sel, tk, t), where(sel, gk, ng), where(sel, sk, ns), select(sel, mk, mat)
+            if uvk is not None:
+                uv = tuple(select(sel, a, b) for a, b in zip(uvk, uv))
 
     for code, k, arrays in _present(geom):
         sel = hit.kind == code
         i = select(sel, hit.index, 0)
         oo, dd = pick(sel, o, d, *k.probe(arrays, i))
         tk, gk, sk = k.rebuild(arrays, i, hit.far & sel, oo, dd)
-        put(sel, tk, gk, sk, take(arrays.material, i))
+        # the texture coordinates at the kind's own hit point (the probe's, for the other rays)
+        uvk = k.texcoords(arrays, i, oo + dd * tk, gk) if texcoords else None
+        put(sel, tk, gk, sk, take(arrays.material, i), uvk)
+    if texcoords and uv is None:  # no shapes
+        uv = (t, t)
     x = o + d * t
-    return Surface(t, x, ng, ns, mat)
+    return Surface(t, x, ng, ns, mat, uv)
 
 
 __all__ = ["Geometry", "Spheres", "Planes", "Patches", "Hit", "Surface", "closest_hit", "occluded", "surface",

@@ -32,6 +32,10 @@ class Kind(NamedTuple):
     # (arrays, index, far, o, d) -> (t, geometric normal, shading normal): the hit rebuilt
     # differentiably from the chosen primitive (normals as ``o`` is: V3 or arrays)
     rebuild: Callable
+    # (arrays, index, x, ng) -> (u, v): the texture coordinates at hit points ``x`` (V3) of the
+    # chosen primitives, ``ng`` their outward geometric normal (the scene format's convention per
+    # kind); called only where a scene has textures
+    texcoords: Callable
 
 
 def nearest(per_primitive: Iterable[tuple]):

@@ -72,11 +72,19 @@ def _read_file(path: str, field: str, r: Reader):
         raise r.fail(f"{field}.file", f"cannot load mesh {path}: {type(e).__name__}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh):  # defensive: force="mesh" returns a Trimesh in trimesh 4
         raise r.fail(f"{field}.file", f"{path} holds no triangle mesh")
-    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), path
+    v = np.asarray(mesh.vertices, np.float64)
+    uv = getattr(mesh.visual, "uv", None)  # OBJ vt, GLB TEXCOORD_0, PLY s, t (seams kept: trimesh
+    # merges only vertices whose texture coordinates agree)
+    if uv is not None:
+        uv = np.asarray(uv, np.float64)
+        if uv.shape != (len(v), 2) or not np.all(np.isfinite(uv)):  # defensive: trimesh gives one per vertex
+            raise r.fail(f"{field}.file", f"{path}: its texture coordinates are not one finite (u, v) per vertex")
+    return v, np.asarray(mesh.faces, np.int64), path, uv
 
 
 def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
-    """Vertices (transformed), faces and per-corner shading normals (F x 3 x 3) of a ``mesh`` shape."""
+    """Vertices (transformed), faces, per-corner shading normals (F x 3 x 3) and per-vertex texture
+    coordinates (V x 2: inline ``uv``, else the file's, else ``None``) of a ``mesh`` shape."""
     import trimesh
 
     has_file = "file" in s
@@ -84,8 +92,9 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
         raise r.fail(field, "a mesh needs either 'file' or both 'vertices' and 'faces'")
     if has_file:
         name = r.string(s["file"], f"{field}.file")
-        v, f, where = _read_file(os.path.join(base_dir, name), field, r)
+        v, f, where, uv = _read_file(os.path.join(base_dir, name), field, r)
     else:
+        uv = None
         for key in ("vertices", "faces"):
             if key not in s:
                 raise r.fail(f"{field}.{key}", "missing required field")
@@ -100,6 +109,10 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
     if f.min() < 0 or f.max() >= len(v):
         bad = int(np.argwhere((f < 0) | (f >= len(v)))[0, 0])
         raise r.fail(label, f"face {bad} indexes a vertex out of range (there are {len(v)} vertices)")
+    if "uv" in s:
+        uv = r.array(s["uv"], f"{field}.uv", 2)
+        if len(uv) != len(v):
+            raise r.fail(f"{field}.uv", f"expected one [u, v] per vertex ({len(v)}), got {len(uv)}")
     if "transform" in s:
         m = _transform(s["transform"], f"{field}.transform", r)
         with np.errstate(over="ignore", invalid="ignore"):
@@ -126,4 +139,4 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
         normals = vn[f]
     else:
         normals = np.repeat(fn[:, None], 3, axis=1)
-    return v, f, normals
+    return v, f, normals, uv

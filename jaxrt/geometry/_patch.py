@@ -15,6 +15,7 @@ rounding; the hit itself is always rebuilt here, differentiably, from the chosen
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional
 
 import equinox as eqx
@@ -45,6 +46,11 @@ class Patches(eqx.Module):
     material: Int[Array, " T"]
     bvh: Optional[_bvh.BVH] = None  # built by accelerate(); its patches must match v0, e1, e2, quad
     key: Optional[Int[Array, "4"]] = None  # digest naming the Embree scene of these patches
+    # texture coordinates, only in scenes with textures (:func:`with_texcoords`): ``(u, v)`` at
+    # v0, v0+e1, v0+e2, and the dual vectors ``a1, a2`` of the edges (``dot(x - v0, a_k)`` is the
+    # hit's coordinate along ``e_k``)
+    uv: Optional[Float[Array, "T 3 2"]] = None
+    dual: Optional[Float[Array, "T 2 3"]] = None
 
     @property
     def count(self) -> int:
@@ -60,7 +66,27 @@ def accelerate(patches: Patches, progress: bool = True) -> Patches:
     bvh = _bvh.from_patches(v0, e1, e2, quad, progress=progress)
     key = _embree.digest(v0, e1, e2, quad)
     _embree.register(key, v0, e1, e2, quad)
-    return Patches(v0, e1, e2, normals, quad, material, bvh, key)
+    return Patches(v0, e1, e2, normals, quad, material, bvh, key, patches.uv, patches.dual)
+
+
+def with_texcoords(patches: Patches, uv: np.ndarray) -> Patches:
+    """``patches`` with texture coordinates ``uv`` (T x 3 x 2, at v0, v0+e1, v0+e2) and the dual
+    vectors of their edges, computed on the host in float64: ``a1 = (e2 x n) / |n|^2`` and
+    ``a2 = (n x e1) / |n|^2`` with ``n = e1 x e2``, so that ``x = v0 + s e1 + t e2`` gives
+    ``s = (x - v0).a1``, ``t = (x - v0).a2`` (degenerate patches, never hit, get zeros)."""
+    e1, e2 = np.asarray(patches.e1, np.float64), np.asarray(patches.e2, np.float64)
+    # the edges scaled to unit size first (then scaled back): no underflow or overflow in |n|^2
+    s1 = np.max(np.abs(e1), axis=1, keepdims=True)
+    s2 = np.max(np.abs(e2), axis=1, keepdims=True)
+    ok = (s1 > 0) & (s2 > 0)
+    f1, f2 = np.where(ok, e1 / np.where(ok, s1, 1), 0), np.where(ok, e2 / np.where(ok, s2, 1), 0)
+    n = np.cross(f1, f2)
+    nn = np.sum(n * n, axis=1, keepdims=True)
+    ok &= nn > 0
+    inv = np.where(ok, 1.0 / np.where(ok, nn, 1.0), 0.0)
+    a1 = np.cross(f2, n) * inv / np.where(ok, s1, 1)
+    a2 = np.cross(n, f1) * inv / np.where(ok, s2, 1)
+    return dataclasses.replace(patches, uv=np.asarray(uv, np.float64), dual=np.stack([a1, a2], 1))
 
 
 def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
@@ -316,4 +342,18 @@ def _search(patches, o, d, tmin, accel):
     return t, idx, None
 
 
-KIND = Kind("patches", _search, occluded, probe, lambda a, idx, far, o, d: rebuild(a, idx, o, d))
+def texcoords(patches: Patches, idx, x, ng):
+    """The per-vertex texture coordinates interpolated at ``x``: ``uv0 + s (uv1 - uv0) + t (uv2 -
+    uv0)`` with ``x = v0 + s e1 + t e2`` (a quad's ``(s, t)`` itself, with its default UVs)."""
+    if patches.uv is None:
+        raise ValueError("these patches have no texture coordinates (jaxrt.geometry._patch.with_texcoords)")
+    w = x - take(V3.of(patches.v0), idx)
+    s = dot(w, take(V3.of(patches.dual[:, 0]), idx))
+    t = dot(w, take(V3.of(patches.dual[:, 1]), idx))
+    uv0, uv1, uv2 = (patches.uv[:, k] for k in range(3))
+    at = lambda a: (take(a[:, 0], idx), take(a[:, 1], idx))
+    (u0, v0), (du1, dv1), (du2, dv2) = at(uv0), at(uv1 - uv0), at(uv2 - uv0)
+    return u0 + s * du1 + t * du2, v0 + s * dv1 + t * dv2
+
+
+KIND = Kind("patches", _search, occluded, probe, lambda a, idx, far, o, d: rebuild(a, idx, o, d), texcoords)

@@ -83,4 +83,11 @@ def _rebuild(planes, idx, far, o, d):
     return t, n, n
 
 
-KIND = Kind("planes", _search, lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild)
+def texcoords(planes, idx, x, ng):
+    """A plane takes no texture (the loader refuses a textured material on one): ``(0, 0)``."""
+    zero = jnp.zeros_like(x.x)
+    return zero, zero
+
+
+KIND = Kind("planes", _search, lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild,
+            texcoords)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -113,5 +115,21 @@ def _rebuild(spheres, idx, far, o, d):
     return t, n, n
 
 
+def _atan2(y, x):
+    """``atan2(y, x)``, with finite derivatives at the origin (where it is 0)."""
+    ok = (y != 0) | (x != 0)
+    return select(ok, jnp.arctan2(select(ok, y, 0.0), select(ok, x, 1.0)), 0.0)
+
+
+def texcoords(spheres: Spheres, idx, x, ng):
+    """``u = 0.5 + atan2(d_x, d_z) / (2 pi)``, ``v = 0.5 + asin(d_y) / pi`` with ``d`` the outward
+    unit normal ``ng`` (``(x - center) / radius``): ``v = 1`` at the top (+y), the seam ``u = 0 = 1``
+    on the -z side. ``asin(d_y)`` is taken as ``atan2(d_y, |(d_x, d_z)|)``, equal on the sphere
+    and with finite derivatives at the poles."""
+    u = 0.5 + _atan2(ng.x, ng.z) / (2.0 * math.pi)
+    v = 0.5 + _atan2(ng.y, safe_sqrt(ng.x * ng.x + ng.z * ng.z)) / math.pi
+    return u, v
+
+
 KIND = Kind("spheres", lambda a, o, d, tmin, accel: search(a, o, d, tmin),
-            lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild)
+            lambda a, o, d, tmin, tmax, accel: blocks(a, o, d, tmin, tmax), probe, _rebuild, texcoords)
