@@ -17,12 +17,12 @@ import optimistix as optx
 
 import jaxrt
 
-from . import _params
+from . import _params, _texels
 from ._params import Component, FitError, forward
 from ._report import Uncertainty, uncertainty
 from ._residuals import Problem, as_list, prepare_targets
 
-SOLVERS = ("auto", "lm", "gauss-newton", "dogleg", "bfgs", "adam", "bracket")
+SOLVERS = ("auto", "lm", "gauss-newton", "dogleg", "bfgs", "adam", "bracket", "lbfgs")  # lbfgs: textures
 _TAGS = frozenset()
 
 
@@ -64,6 +64,7 @@ class FitResult:
     history_values: list = field(repr=False, default_factory=list)  # values by path after each step
     edge_grad: list = field(default_factory=list)  # paths differentiated as the pixel (see fit's edge_grad)
     timing: dict = field(default_factory=dict)  # where the time went (see fit)
+    unseen: dict = field(default_factory=dict)  # per fitted texture: (H, W) bool, texels no view sees
 
     @property
     def loss(self) -> float:
@@ -644,7 +645,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
         spp: Optional[int] = None, max_depth: Optional[int] = None, noise_sigma: Optional[float] = None,
         callback: Optional[Callable[[Iteration], Any]] = None, bounds: Optional[Mapping[str, Any]] = None,
         learning_rate: float = 0.05, render_options: Optional[Mapping[str, Any]] = None,
-        edge_grad: str = "auto") -> FitResult:
+        edge_grad: str = "auto", prior=None) -> FitResult:
     """Recover the parameters ``params`` of ``scene`` from ``targets``.
 
     ``scene``: a :class:`jaxrt.Scene`, or a list of scenes that share materials (several views:
@@ -682,6 +683,14 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     lower loss and goes on from there if it finds one (at most ``LANDING_CHECKS`` times).
     ``"ad"``: plain AD for every parameter.
 
+    Textures (a path naming a textured field, such as ``floor.rho``: every texel an unknown)
+    are fitted matrix-free (:mod:`fitting._texels`): ``solver`` ``"lm"`` (the default there:
+    projected Levenberg-Marquardt, the normal equations by conjugate gradients on ``jvp`` and
+    ``vjp``) or ``"lbfgs"`` (optimistix); texels in ``[0, 1]``; ``prior`` ``"tv=w"`` or
+    ``"smooth=w"`` adds a total-variation or smoothness term of weight ``w``; texels no view sees
+    stay at their start (``result.unseen``: a mask per texture). ``result.recovered[path]`` is the
+    texture, an array (H, W, 3).
+
     ``result.timing`` says where the time went: set-up, the first call of each program
     (compile, or load from the persistent cache), per-step render and solver time.
 
@@ -707,7 +716,32 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     atol = (1e-9 if f64 else 1e-6) if atol is None else float(atol)
     warnings: list[str] = []
 
-    comps = _params.components(list(params) if not isinstance(params, str) else [params], scenes[0].params, bounds)
+    plist = list(params) if not isinstance(params, str) else [params]
+    textures = _texels.texture_paths(plist, scenes[0].params)
+    if textures:
+        scalars = [p for p in plist if _params.parse_path(p, scenes[0].params)[0] not in textures]
+        comps = _params.components(scalars, scenes[0].params, bounds and {k: v for k, v in bounds.items()
+                                                                          if k not in textures}) if scalars else []
+        for i, s in enumerate(scenes[1:], 1):
+            for path in textures:
+                if np.shape(s.params.get(path)) != np.shape(scenes[0].params[path]):
+                    raise FitError(f"texture {path!r} is not in scene {i} with the shape {np.shape(scenes[0].params[path])}"
+                                   f" ({s.file or 'views must share materials'})")
+        tgts, sqrtws, _ = prepare_targets(scenes, targets, mask, weights, warnings)
+        render_kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
+        try:
+            return _texels.fit_textures(scenes, tgts, sqrtws, plist, comps, solver=solver, init=init, bounds=bounds,
+                                        max_steps=int(max_steps), rtol=rtol, render_kw=render_kw, prior=prior,
+                                        callback=callback, t0=t0, warnings=warnings)
+        except ValueError as e:
+            if isinstance(e, FitError):
+                raise
+            raise FitError(str(e)) from None
+    if prior is not None:
+        raise FitError("prior applies to textures; none of the fitted parameters is one")
+    if solver == "lbfgs":
+        raise FitError("solver 'lbfgs' fits textures; for these parameters use 'lm' or 'bfgs'")
+    comps = _params.components(plist, scenes[0].params, bounds)
     for i, s in enumerate(scenes[1:], 1):
         for c in comps:
             if c.base not in s.params:

@@ -222,23 +222,55 @@ def table(result, truth: Optional[dict] = None) -> str:
             return "[" + ", ".join(fmt(a) for a in v) + "]"
         return f"{v:.6g}"
 
+    def fmt_value(v):
+        if isinstance(v, np.ndarray) and v.ndim == 3:  # a texture
+            mean = ", ".join(f"{m:.3g}" for m in v.reshape(-1, 3).mean(0))
+            return f"{v.shape[0]}x{v.shape[1]} texture, mean [{mean}]"
+        return fmt(v)
+
     head = ["parameter"] + (["true"] if truth is not None else []) + ["initial", "recovered", "std. error"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for path in result.recovered:
-        cells = [path] + ([fmt(truth.get(path))] if truth is not None else [])
-        cells += [fmt(result.initial[path]), fmt(result.recovered[path]), fmt(result.stderr[path])]
+        cells = [path] + ([fmt_value(truth.get(path))] if truth is not None else [])
+        cells += [fmt_value(result.initial[path]), fmt_value(result.recovered[path]), fmt(result.stderr[path])]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
 def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
-    """RESULT.json (with ``extra`` keys), the residual images and the convergence plot, each atomically."""
+    """RESULT.json (with ``extra`` keys), the residual images and the convergence plot, each atomically.
+
+    A fitted texture is written beside RESULT.json as ``<stem>.<path>.exr`` (H x W x 3, rows from
+    the top), its texels no view sees as ``<stem>.<path>.unseen.png`` (white: unseen); in the
+    JSON, ``recovered[path]`` is that EXR's file name relative to RESULT.json, ``initial[path]``
+    the start's mean colour, and ``textures[path]`` says the shape, the files and the unseen count."""
+    import jaxrt
+
     files = outputs(path, len(result.residual_images))
     data = result.to_dict()
     data.update(extra or {})
     data["files"] = files
+    written = []
+    stem = os.path.splitext(path)[0]
+    folder = os.path.dirname(os.path.abspath(path))
+    textures = {}
+    for key, value in result.recovered.items():
+        if not (isinstance(value, np.ndarray) and value.ndim == 3):
+            continue
+        exr, mask = f"{stem}.{key}.exr", f"{stem}.{key}.unseen.png"
+        jaxrt.save_image(exr, value)
+        unseen = np.asarray(result.unseen.get(key, np.zeros(value.shape[:2], bool)))
+        jaxrt.save_image(mask, np.repeat(unseen[..., None].astype(np.float64), 3, axis=2))
+        written += [exr, mask]
+        rel = lambda f: os.path.relpath(os.path.abspath(f), folder)
+        data["recovered"] = {**data["recovered"], key: rel(exr)}
+        data["initial"] = {**data["initial"], key: np.asarray(result.initial[key]).reshape(-1, 3).mean(0).tolist()}
+        textures[key] = {"shape": list(value.shape), "file": rel(exr), "unseen_mask": rel(mask),
+                         "unseen_texels": int(unseen.sum())}
+    if textures:
+        data["textures"] = textures
     if result.residual_images:
         write_residual_images(files["residual_exr"], files["residual_png"], result.residual_images)
     plot_convergence(files["convergence_png"], result)
     write_json(path, data)
-    return [path] + files["residual_exr"] + files["residual_png"] + [files["convergence_png"]]
+    return [path] + files["residual_exr"] + files["residual_png"] + [files["convergence_png"]] + written

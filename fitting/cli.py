@@ -98,12 +98,15 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--params", action="append", required=True, metavar="P,P,...",
                    help="parameter paths to fit, comma-separated (plastic.rho, glass.eta, floor.rho[0], ...)")
     f.add_argument("--solver", default="auto", choices=SOLVERS,
-                   help="auto (default): bracket for one scalar unknown, else lm")
+                   help="auto (default): bracket for one scalar unknown, else lm (matrix-free where a texture is "
+                        "fitted; lbfgs also fits textures)")
     f.add_argument("--init", action="append", metavar="P=V,...",
                    help="start values, e.g. glass.eta=1.3,plastic.rho=[0.5,0.2,0.1] (default: the scene's)")
     f.add_argument("--bounds", action="append", metavar="P=LO:HI,...",
                    help="constraint bounds, e.g. glass.eta=1:2.5 (HI empty: no upper bound)")
     f.add_argument("--mask", action="store_true", help="mask out NaN/inf target pixels instead of failing")
+    f.add_argument("--prior", metavar="KIND=W",
+                   help="for textures: tv=W (total variation) or smooth=W (squared differences of neighbouring texels)")
     f.add_argument("--max-steps", type=int, default=100, help="most solver steps (default 100)")
     f.add_argument("--spp", type=int, help="samples per pixel (overrides the scene)")
     f.add_argument("--max-depth", type=int, help="reflection/refraction bounces (overrides the scene)")
@@ -195,7 +198,7 @@ def fit_command(args) -> int:
                      mask=True if args.mask else None, max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
                      spp=args.spp, max_depth=args.max_depth, noise_sigma=args.noise_sigma,
                      callback=None if args.quiet else print_iteration, bounds=bounds or None,
-                     learning_rate=args.learning_rate, edge_grad=args.edge_grad)
+                     learning_rate=args.learning_rate, edge_grad=args.edge_grad, prior=args.prior)
     except FitError as e:
         return _fail(str(e))
     result.timing["load_s"] = load_s

@@ -4,7 +4,6 @@ against plain colours, texel gradients against finite differences, and the loade
 
 import json
 import math
-import os
 
 import jax
 import jax.numpy as jnp

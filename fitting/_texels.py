@@ -1,0 +1,344 @@
+"""Fits with textures: every texel an unknown (``floor.rho`` of shape (H, W, 3) is ``3 H W`` of
+them), so nothing here forms a Jacobian.
+
+* ``"lm"`` (the default): projected, matrix-free Levenberg-Marquardt. Each step solves
+  ``(J_F^T J_F + mu d I) delta = -g_F`` by conjugate gradients (lineax ``CG``) on products with
+  ``J`` (``jax.linearize``, forward mode) and ``J^T`` (its transpose), over the free unknowns
+  ``F`` (those not held at a bound by the gradient, and no unseen texel); ``d`` is the mean of
+  ``diag(J^T J)`` (estimated from one product with a random sign vector), so that ``mu`` is
+  scale-free. The step is clipped into the box and kept where it lowers the loss (``mu``
+  falls), else ``mu`` grows and the step is solved again. One compiled program per scene
+  structure holds the render, its linearization, the transpose and the whole CG loop.
+* ``"lbfgs"``: optimistix's L-BFGS on ``0.5 |r|^2`` in the unconstrained variables of
+  :mod:`fitting._params` (a sigmoid into the bounds), the render's gradient by reverse mode.
+
+Bounds: texels of a colour field in ``[0, 1]`` (``bounds`` as for scalars); scalar parameters
+beside a texture keep their usual bounds. A texel that no view sees (its column of ``J`` is
+zero at the start: ``|J^T 1| + |J^T s| = 0`` for a random sign vector ``s``) stays at its start
+and is reported. ``prior``: ``"smooth"`` adds ``sqrt(w) (t_a - t_b)`` for every pair of
+neighbouring texels, ``"tv"`` adds ``sqrt(w) ((t_a - t_b)^2 + eps^2)^(1/4)`` (a smoothed total
+variation, ``eps = 1e-3``), so the loss gains ``0.5 w sum (t_a - t_b)^2`` or about
+``0.5 w sum |t_a - t_b|``.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+import jaxrt
+
+from . import _params
+from ._params import FitError
+from ._residuals import _SceneKey
+
+TEXTURE_SOLVERS = ("lm", "lbfgs")
+PRIORS = ("smooth", "tv")
+TV_EPS = 1e-3
+CG_STEPS = 200  # conjugate-gradient iterations per LM step at most
+CG_RTOL = 1e-6
+
+
+def texture_paths(paths: Sequence[str], scene_params: Mapping[str, Any]) -> list[str]:
+    """The paths of ``paths`` that name a texture (a parameter of shape (H, W, 3))."""
+    out = []
+    for p in paths:
+        base, _ = _params.parse_path(p, scene_params)  # a channel of a texture is an error there
+        if np.ndim(scene_params[base]) == 3:
+            out.append(base)
+    return out
+
+
+def parse_prior(prior) -> Optional[tuple[str, float]]:
+    """``"tv=1e-3"``, ``"smooth=0.01"``, ``("tv", 1e-3)`` or None -> ``(kind, weight)`` or None."""
+    if prior is None:
+        return None
+    if isinstance(prior, str):
+        kind, _, w = prior.partition("=")
+        try:
+            weight = float(w)
+        except ValueError:
+            raise FitError(f"prior {prior!r}: expected kind=weight, e.g. tv=1e-3 or smooth=1e-2") from None
+    else:
+        kind, weight = prior
+    if kind not in PRIORS:
+        raise FitError(f"prior {kind!r}: choose one of {', '.join(PRIORS)}")
+    if not (np.isfinite(weight) and weight >= 0):
+        raise FitError(f"prior {kind}: the weight must be a finite number >= 0, got {weight!r}")
+    return kind, float(weight)
+
+
+class _Layout:
+    """Where each unknown lives in the flat vector ``x`` (user units): the textures' texels, then
+    the scalar components."""
+
+    def __init__(self, scene: jaxrt.Scene, tex_paths, comps, init, bounds):
+        self.tex = []  # (path, shape, offset)
+        x0, lo, hi = [], [], []
+        offset = 0
+        init, bounds = dict(init or {}), dict(bounds or {})
+        for path in tex_paths:
+            shape = np.shape(scene.params[path])
+            start = np.asarray(scene.params[path], np.float64)
+            if path in init:
+                try:
+                    start = np.broadcast_to(np.asarray(init.pop(path), np.float64), shape).copy()
+                except ValueError:
+                    raise FitError(f"init {path}: expected a number, a colour or an array of shape {shape}") from None
+            c = _params.default_constraint(path)
+            b_lo, b_hi = c.lo, c.hi
+            if path in bounds:
+                b = bounds.pop(path)
+                b_lo, b_hi = (float(b[0]), np.inf if b[1] is None else float(b[1])) if isinstance(b, (tuple, list)) \
+                    else (c.lo, float(b))
+            if not np.all(np.isfinite(start)):
+                raise FitError(f"init {path}: texels must be finite")
+            self.tex.append((path, shape, offset))
+            size = int(np.prod(shape))
+            x0.append(np.clip(start, b_lo, b_hi).ravel())
+            lo.append(np.full(size, b_lo)), hi.append(np.full(size, b_hi))
+            offset += size
+        self.n_texels = offset
+        self.comps = comps
+        if comps:
+            xs, nudged = _params.initial_values(comps, scene.params, init or None)
+            self.warnings = nudged
+            x0.append(np.asarray(xs, np.float64))
+            lo.append(np.array([c.constraint.lo for c in comps]))
+            hi.append(np.array([c.constraint.hi for c in comps]))
+        else:
+            if init:
+                raise FitError(f"init names {', '.join(init)}, which is not being fitted")
+            self.warnings = []
+        self.x0, self.lo, self.hi = (np.concatenate(a) for a in (x0, lo, hi))
+
+    @property
+    def spec(self) -> tuple:
+        """What the compiled programs depend on (hashable)."""
+        return tuple(self.tex), tuple(c.name for c in self.comps), self.n_texels
+
+    def values(self, x) -> dict:
+        return _values(self.spec, x)
+
+    def by_path(self, x) -> dict:
+        x = np.asarray(x, np.float64)
+        out = {path: x[o:o + int(np.prod(shape))].reshape(shape) for path, shape, o in self.tex}
+        if self.comps:
+            out.update(_params.by_path(self.comps, x[self.n_texels:]))
+        return out
+
+
+def _values(spec, x) -> dict:
+    """The render's overrides at ``x`` (``spec``: :attr:`_Layout.spec`)."""
+    tex, names, n_texels = spec
+    out = {path: x[o:o + int(np.prod(shape))].reshape(shape) for path, shape, o in tex}
+    for k, name in enumerate(names):
+        out[name] = x[n_texels + k]
+    return out
+
+
+def _prior_residuals(spec, x, tv, sqrt_w):
+    """The prior's residuals for every pair of neighbouring texels: ``sqrt_w d`` (smooth) or
+    ``sqrt_w (d^2 + eps^2)^(1/4)`` (``tv``; both traced values, so one program serves every
+    prior and none, with ``sqrt_w = 0``)."""
+    out = []
+    for path, shape, o in spec[0]:
+        t = x[o:o + int(np.prod(shape))].reshape(shape)
+        for d in (t[:, 1:] - t[:, :-1], t[1:] - t[:-1]):
+            d = d.ravel()
+            out.append(sqrt_w * jnp.where(tv, jnp.sqrt(jnp.sqrt(d * d + TV_EPS ** 2)), d))
+    return jnp.concatenate(out) if out else jnp.zeros((0,), x.dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(keys: tuple, spec: tuple, kw: tuple):
+    """The compiled programs of a texture fit: ``loss``, ``seen`` and the LM ``step``, for the
+    scenes ``keys`` (by content), the layout ``spec`` and the render options ``kw``. Targets,
+    weights, the prior, bounds and damping are arguments: a second fit of the same scenes
+    compiles nothing."""
+    scenes = [k.scene for k in keys]
+    opts = dict(kw)
+
+    def data(x, tgts, sws):
+        vals = _values(spec, x)
+        return jnp.concatenate([(w * (jaxrt.render(s, vals, **opts) - t)).ravel() for s, t, w in zip(scenes, tgts, sws)])
+
+    def residuals(x, a):
+        return jnp.concatenate([data(x, a["tgts"], a["sws"]), _prior_residuals(spec, x, a["tv"], a["sqrt_w"])])
+
+    loss = jax.jit(lambda x, a: 0.5 * jnp.sum(residuals(x, a) ** 2))
+
+    @jax.jit
+    def seen(x, a):
+        r, jvp = jax.linearize(lambda x: data(x, a["tgts"], a["sws"]), x)
+        vjp = jax.linear_transpose(jvp, x)
+        s = jnp.where(jax.random.bernoulli(jax.random.key(1), 0.5, r.shape), 1.0, -1.0).astype(r.dtype)
+        return (jnp.abs(vjp(jnp.ones_like(r))[0]) + jnp.abs(vjp(s)[0])) > 0
+
+    @jax.jit
+    def step(x, mu, a):
+        lo, hi, fixed = a["lo"], a["hi"], a["fixed"]
+        r, jvp = jax.linearize(lambda x: residuals(x, a), x)
+        vjp = jax.linear_transpose(jvp, x)
+        jt = lambda v: vjp(v)[0]
+        g = jt(r)
+        # free: not fixed (unseen), and not held at a bound by the gradient
+        free = ~fixed & ~((x <= lo) & (g > 0)) & ~((x >= hi) & (g < 0))
+        z = jnp.where(jax.random.bernoulli(jax.random.key(0), 0.5, x.shape), 1.0, -1.0).astype(x.dtype)
+        z = jnp.where(free, z, 0.0)
+        scale = jnp.sum(jvp(z) ** 2) / jnp.maximum(jnp.sum(free), 1)  # mean diag(J^T J) over the free unknowns
+        lam = mu * jnp.where(scale > 0, scale, 1.0)
+        mask = lambda v: jnp.where(free, v, 0.0)
+        op = lx.FunctionLinearOperator(lambda v: mask(jt(jvp(mask(v)))) + lam * v,
+                                       jax.ShapeDtypeStruct(x.shape, x.dtype), tags=lx.positive_semidefinite_tag)
+        sol = lx.linear_solve(op, -mask(g), lx.CG(rtol=CG_RTOL, atol=0.0, max_steps=CG_STEPS), throw=False)
+        return jnp.clip(x + mask(sol.value), lo, hi), jnp.linalg.norm(mask(g))
+
+    return loss, seen, step
+
+
+def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bounds, max_steps: int, rtol: float,
+                 render_kw: dict, prior, callback, t0: float, warnings: list):
+    """The fit of :func:`fitting.fit` when a path names a texture (see the module docstring)."""
+    from ._fit import FitResult, Iteration
+
+    if solver == "auto":
+        solver = "lm"
+    if solver not in TEXTURE_SOLVERS:
+        raise FitError(f"solver {solver!r} does not fit textures; choose one of {', '.join(TEXTURE_SOLVERS)} "
+                       "(a texture has thousands of unknowns)")
+    prior = parse_prior(prior)
+    tex_paths = texture_paths(paths, scenes[0].params)
+    layout = _Layout(scenes[0], tex_paths, comps, init, bounds)
+    warnings += layout.warnings
+    kw = tuple(sorted((k, v) for k, v in render_kw.items() if v is not None))
+    dtype = jnp.result_type(float)
+    keys = tuple(_SceneKey(s) for s in scenes)
+    loss_p, seen_p, step_p = _programs(keys, layout.spec, kw)
+    kind, weight = prior or ("smooth", 0.0)
+    x0 = jnp.asarray(layout.x0, dtype)
+    args = {"tgts": [jnp.asarray(t, dtype) for t in tgts], "sws": [jnp.asarray(w, dtype) for w in sqrtws],
+            "tv": jnp.asarray(kind == "tv"), "sqrt_w": jnp.asarray(np.sqrt(weight), dtype),
+            "lo": jnp.asarray(layout.lo, dtype), "hi": jnp.asarray(layout.hi, dtype)}
+    timing: dict = {"compile": {}}
+    tc = time.perf_counter()
+    seen = np.asarray(seen_p(x0, args))
+    timing["compile"]["seen (first call)"] = time.perf_counter() - tc
+    unseen = ~seen[: layout.n_texels]
+    if not seen[: layout.n_texels].any():
+        raise FitError(f"no view sees any texel of {', '.join(tex_paths)}: is the textured surface in view and lit?")
+    for k, c in enumerate(comps):
+        if not seen[layout.n_texels + k]:
+            raise FitError(f"no pixel depends on {c.name} at the start; {_params.hint(c.base)}")
+    args["fixed"] = jnp.asarray(~seen)
+    loss_fn = lambda x: loss_p(x, args)
+
+    hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
+
+    def record(x, loss, gnorm, step):
+        hist["loss"].append(float(loss)), hist["grad"].append(float(gnorm)), hist["step"].append(float(step))
+        hist["elapsed"].append(time.perf_counter() - t0)
+        if callback is not None:
+            callback(Iteration(len(hist["loss"]) - 1, float(loss), float(gnorm), float(step),
+                               hist["elapsed"][-1], {}))
+
+    t_solve = time.perf_counter()
+    if solver == "lm":
+        x, result = _solve_lm(lambda x, mu: step_p(x, mu, args), loss_fn, x0, max_steps, rtol, record, timing)
+    else:
+        x, result = _solve_lbfgs(loss_fn, x0, args["lo"], args["hi"], args["fixed"], max_steps, rtol, record, timing)
+    timing["solve_s"] = time.perf_counter() - t_solve
+    x = np.asarray(x, np.float64)
+    n_unseen = int(unseen.sum())
+    if n_unseen:
+        warnings.append(f"{n_unseen} of {layout.n_texels} texel channels are seen by no view; they are left at "
+                        "their start (see the unseen masks)")
+    warnings.append("standard errors are not computed for fits with textures")
+    success = result.startswith("successful")
+    if not success and result != "interrupted":
+        warnings.append(f"the solver stopped without converging ({result.split(':')[0]}) after "
+                        f"{len(hist['loss']) - 1} steps")
+    masks = {}
+    for path, shape, o in layout.tex:
+        masks[path] = unseen[o:o + int(np.prod(shape))].reshape(shape).all(axis=2)
+    rec, ini = layout.by_path(x), layout.by_path(layout.x0)
+    vals = layout.values(jnp.asarray(x, dtype))
+    images = [np.asarray(w * (jaxrt.render(s, vals, **dict(kw)) - t)) for s, t, w in zip(scenes, tgts, sqrtws)]
+    n_used = int(sum(np.count_nonzero(np.asarray(w)) for w in sqrtws))
+    timing["total_s"] = time.perf_counter() - t0
+    return FitResult(
+        recovered=rec, initial=ini, stderr={p: None for p in rec}, loss_history=hist["loss"],
+        grad_norm_history=hist["grad"], step_size_history=hist["step"], elapsed_history=hist["elapsed"],
+        steps=len(hist["loss"]) - 1, wall_time_s=time.perf_counter() - t0, solver=solver, result=result,
+        success=success, warnings=warnings, cond=None, cond_scaled=None, covariance=None,
+        components=list(tex_paths) + [c.name for c in comps], sigma=None, n_residuals=n_used,
+        residual_images=images, history_values=hist["values"], edge_grad=[], timing=timing, unseen=masks)
+
+
+def _solve_lm(step, loss_fn, x0, max_steps, rtol, record, timing):
+    tc = time.perf_counter()
+    loss = float(loss_fn(x0))
+    timing["compile"]["loss (first call)"] = time.perf_counter() - tc
+    x, mu = x0, 1e-4
+    record(x, loss, np.nan, 0.0)
+    first = True
+    result = "nonlinear_max_steps_reached"
+    try:
+        for _ in range(max_steps):
+            tc = time.perf_counter()
+            x_new, gnorm = step(x, mu)
+            if first:
+                timing["compile"]["lm step (first call)"] = time.perf_counter() - tc
+                first = False
+            new = float(loss_fn(x_new))
+            moved = float(jnp.max(jnp.abs(x_new - x)))
+            if np.isfinite(new) and new <= loss:
+                done = loss - new <= rtol * loss or moved <= 1e-9 or new == 0.0
+                x, loss = x_new, new
+                mu = max(mu / 4.0, 1e-9)
+                record(x, loss, float(gnorm), moved)
+                if done:
+                    result = "successful"
+                    break
+            else:
+                mu *= 8.0
+                if mu > 1e8:
+                    result = "successful"  # no step lowers the loss: a (bounded) minimum
+                    break
+    except KeyboardInterrupt:
+        result = "interrupted"
+    return x, result
+
+
+def _solve_lbfgs(loss_fn, x0, lo, hi, fixed, max_steps, rtol, record, timing):
+    """L-BFGS (optimistix) in unconstrained variables: ``x = lo + (hi - lo) sigmoid(u)`` for bounded
+    unknowns, ``lo + exp(u)`` for those bounded below only; the unseen texels stay fixed."""
+    bounded = np.isfinite(np.asarray(hi))
+    lo_, hi_ = jnp.asarray(lo), jnp.where(jnp.asarray(bounded), hi, lo + 1.0)
+    span = hi_ - lo_
+    m = 1e-3 * span
+    xin = jnp.clip(x0, lo_ + m, jnp.where(jnp.asarray(bounded), hi_ - m, jnp.inf))
+    t = (xin - lo_) / span
+    u0 = jnp.where(jnp.asarray(bounded), jnp.log(t) - jnp.log1p(-t), jnp.log(jnp.maximum(xin - lo_, 1e-300)))
+
+    def to_x(u):
+        x = jnp.where(jnp.asarray(bounded), lo_ + span * jax.nn.sigmoid(u), lo_ + jnp.exp(jnp.minimum(u, 700.0)))
+        return jnp.where(fixed, x0, x)
+
+    fn = lambda u, _: loss_fn(to_x(u))
+    record(x0, float(loss_fn(x0)), np.nan, 0.0)
+    tc = time.perf_counter()
+    sol = optx.minimise(fn, optx.LBFGS(rtol=rtol, atol=1e-12), u0, max_steps=max(max_steps, 1), throw=False)
+    timing["compile"]["lbfgs (compile and solve)"] = time.perf_counter() - tc
+    x = to_x(sol.value)
+    steps = int(sol.stats["num_steps"])
+    record(x, float(loss_fn(x)), np.nan, float(jnp.max(jnp.abs(x - x0))))
+    ok = bool(sol.result == optx.RESULTS.successful)
+    return x, ("successful" if ok else "nonlinear_max_steps_reached") + f" ({steps} L-BFGS steps)"
