@@ -22,7 +22,7 @@ from ._params import Component, FitError, forward
 from ._report import Uncertainty, uncertainty
 from ._residuals import Problem, as_list, prepare_targets
 
-SOLVERS = ("auto", "lm", "gauss-newton", "dogleg", "bfgs", "adam", "bracket", "lbfgs")  # lbfgs: textures
+SOLVERS = ("auto", "lm", "gauss-newton", "dogleg", "bfgs", "adam", "bracket", "lbfgs")
 _TAGS = frozenset()
 
 
@@ -146,8 +146,8 @@ class _Stepper:
 
 @functools.lru_cache(maxsize=32)
 def _stepper(solver: str, rtol: float, atol: float) -> _Stepper:
-    if solver == "bfgs":
-        return _Stepper(optx.BFGS(rtol, atol), least_squares=False)
+    if solver in ("bfgs", "lbfgs"):
+        return _Stepper((optx.BFGS if solver == "bfgs" else optx.LBFGS)(rtol, atol), least_squares=False)
     cls = {"lm": optx.LevenbergMarquardt, "gauss-newton": optx.GaussNewton, "dogleg": optx.Dogleg}[solver]
     return _Stepper(cls(rtol, atol), least_squares=True)
 
@@ -656,7 +656,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
 
     ``solver``: ``"auto"`` (default: ``"bracket"`` for one scalar unknown, else ``"lm"``),
     ``"lm"`` (optx.LevenbergMarquardt), ``"gauss-newton"``, ``"dogleg"``, ``"bfgs"`` (optx.BFGS
-    on ``0.5 * sum r^2``), ``"adam"`` (optax, ``learning_rate``) or ``"bracket"`` (one unknown
+    on ``0.5 * sum r^2``; ``"lbfgs"``: optx.LBFGS), ``"adam"`` (optax, ``learning_rate``) or ``"bracket"`` (one unknown
     only: the minimum bracketed from the start's derivative, then Brent's method on the loss
     values, :func:`_solve_bracket`; ``result.solver`` names the one that ran). ``init``: start
     values by path (number, or 3 values for a colour), else the scene's. ``mask``: ``True`` masks
@@ -739,8 +739,6 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
             raise FitError(str(e)) from None
     if prior is not None:
         raise FitError("prior applies to textures; none of the fitted parameters is one")
-    if solver == "lbfgs":
-        raise FitError("solver 'lbfgs' fits textures; for these parameters use 'lm' or 'bfgs'")
     comps = _params.components(plist, scenes[0].params, bounds)
     for i, s in enumerate(scenes[1:], 1):
         for c in comps:

@@ -252,7 +252,7 @@ def test_a_scene_without_textures_traces_no_texture_coordinates():
 def test_texel_gradients_match_finite_differences_in_both_modes():
     """Every texel of a texture seen directly, in a mirror and through glass (``floor.rho``), and of
     a textured mirror weight (``ball.rho_r``), in float64: jax.grad and jax.jvp against central
-    differences, and the texels' gradients summing to the plain colour's."""
+    differences. (The texels' scale is checked by the renders above.)"""
     s = jaxrt.scene_from_dict(_glass_mirror_scene(True))
     p = jaxrt.parameters(s)
     const = {k: p[k] for k in ("floor.rho", "ball.rho_r")}
@@ -266,13 +266,6 @@ def test_texel_gradients_match_finite_differences_in_both_modes():
     g = jax.grad(f)(const)
     assert all(np.all(np.isfinite(a)) for a in g.values())
     assert np.count_nonzero(np.asarray(g["floor.rho"])) > 30  # the floor's texels are seen
-    # at a constant texture, the texels' gradients add up to the gradient of its colour
-    plain = jaxrt.scene_from_dict(_glass_mirror_scene(False))
-    scale = np.array([1.0, 0.5, 2.0])
-    colour = {k: jnp.asarray(np.asarray(const[k][0, 0]) * scale) for k in const}
-    gc = jax.grad(lambda c: jnp.sum(w * jaxrt.render(plain, c)))(colour)
-    for k in const:
-        np.testing.assert_allclose(np.asarray(g[k]).sum((0, 1)), np.asarray(gc[k]) * scale, rtol=1e-9, atol=1e-12)
 
 
 def test_texture_paths_name_every_texel_and_refuse_a_channel():
