@@ -151,6 +151,8 @@ def _check_keys(d, allowed, where):
 
 
 def _rgb(x, where="colour"):
+    if isinstance(x, dict):
+        raise ValueError(f"{where}: a texture; this bridge translates colours only")
     a = np.broadcast_to(np.asarray(x, dtype=float), (3,)) if np.ndim(x) == 0 else np.asarray(x, float)
     if a.shape != (3,):
         raise ValueError(f"{where}: expected a number or 3 numbers, got {x!r}")
