@@ -245,9 +245,9 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
     def record(x, loss, gnorm, step):
         hist["loss"].append(float(loss)), hist["grad"].append(float(gnorm)), hist["step"].append(float(step))
         hist["elapsed"].append(time.perf_counter() - t0)
-        if callback is not None:
+        if callback is not None:  # the values (textures as arrays) only for a callback: a copy per step
             callback(Iteration(len(hist["loss"]) - 1, float(loss), float(gnorm), float(step),
-                               hist["elapsed"][-1], {}))
+                               hist["elapsed"][-1], layout.by_path(np.asarray(x))))
 
     t_solve = time.perf_counter()
     if solver == "lm":

@@ -76,7 +76,25 @@ WIP = {
 WIP_NOTEBOOKS = ()  # notebooks of an open issue, by name prefix (none now)
 
 
+# The files in the order their tests start, the longest first (measured totals, heaviest first, of
+# each run: the README's command and the slow set). ``--dist loadfile`` hands each worker whole
+# files in collection order; in alphabetical order a long file (the 4-device check, 5 min) started
+# last and ran alone at the end. Largest first keeps the two workers busy to the end. Files not
+# named follow in their usual order.
+FIRST = {
+    "main": ("test_stability.py", "test_edge_gradients.py", "test_bvh.py", "test_fitting.py", "test_gradients.py",
+             "test_fitting_cli.py", "test_closed_forms.py", "test_tricks.py", "test_extremes.py", "test_textures.py",
+             "test_fit_textures.py", "test_integrator.py", "test_meshes.py"),
+    "slow": ("test_integrator.py", "test_scale_out.py", "test_edge_gradients.py", "test_notebooks.py",
+             "test_bench.py", "test_bench_fit.py", "test_bvh.py", "test_textures.py", "test_stability.py",
+             "test_tricks.py", "test_extremes.py", "test_fit_textures.py"),
+}
+
+
 def pytest_collection_modifyitems(config, items):
+    run = "main" if "not slow" in (config.getoption("markexpr", "") or "") else "slow"
+    rank = {name: i for i, name in enumerate(FIRST[run])}
+    items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))  # stable: files keep their tests' order
     for item in items:
         name = os.path.basename(str(item.fspath))
         if name in WIP or (name == "test_notebooks.py" and any(n in item.nodeid for n in WIP_NOTEBOOKS)):

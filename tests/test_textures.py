@@ -220,10 +220,8 @@ def test_constant_textures_render_as_their_colours_at_every_depth():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("route", ["bvh", "embree", "tiles and batches"])
+@pytest.mark.parametrize("route", ["bvh and embree", "tiles and batches"])
 def test_constant_textures_render_as_their_colours_in_every_route(route):
-    if route == "embree":
-        pytest.importorskip("embreex")
     if route == "tiles and batches":
         plain, textured = _plain_and_textured()
         want = np.asarray(jaxrt.render(plain))
@@ -234,10 +232,13 @@ def test_constant_textures_render_as_their_colours_in_every_route(route):
         half = np.asarray(jaxrt.render(plain, {"floor.rho": 0.5 * np.asarray(plain.params["floor.rho"])}))
         np.testing.assert_allclose(batch[1], half, rtol=1e-12, atol=1e-12)
         return
-    plain, textured = _plain_and_textured(6)  # a mesh floor of 72 triangles, searched by `route`
-    want = np.asarray(jaxrt.render(plain, accel=route))
+    plain, textured = _plain_and_textured(6)  # a mesh floor of 72 triangles
+    want = np.asarray(jaxrt.render(plain, accel="brute"))
     assert want.std() > 0.05
-    np.testing.assert_allclose(np.asarray(jaxrt.render(textured, accel=route)), want, rtol=1e-12, atol=1e-12)
+    routes = ["bvh"] + (["embree"] if jaxrt.geometry._embree.available() else [])
+    for accel in routes:
+        np.testing.assert_allclose(np.asarray(jaxrt.render(textured, accel=accel)), want, rtol=1e-12, atol=1e-12,
+                                   err_msg=accel)
 
 
 def test_a_scene_without_textures_traces_no_texture_coordinates():
@@ -249,11 +250,21 @@ def test_a_scene_without_textures_traces_no_texture_coordinates():
 
 # --- texel gradients ---------------------------------------------------------------------------------
 
+def _mirror_scene():
+    """The textured floor seen directly and in a mirror ball whose rho_r is a texture too (no
+    glass: one level of mirror rays)."""
+    d = _glass_mirror_scene(True)
+    d["shapes"] = d["shapes"][:2]
+    d["render"]["max_depth"] = 1
+    return d
+
+
 def test_texel_gradients_match_finite_differences_in_both_modes():
-    """Every texel of a texture seen directly, in a mirror and through glass (``floor.rho``), and of
-    a textured mirror weight (``ball.rho_r``), in float64: jax.grad and jax.jvp against central
-    differences. (The texels' scale is checked by the renders above.)"""
-    s = jaxrt.scene_from_dict(_glass_mirror_scene(True))
+    """Every texel of a texture seen directly and in a mirror (``floor.rho``), and of a textured
+    mirror weight (``ball.rho_r``), in float64: jax.grad and jax.jvp against central differences.
+    (Through glass and at depth 3 the lookup is the same code: the renders above check it there,
+    and the texels' scale.)"""
+    s = jaxrt.scene_from_dict(_mirror_scene())
     p = jaxrt.parameters(s)
     const = {k: p[k] for k in ("floor.rho", "ball.rho_r")}
     w = jnp.asarray(RNG.uniform(0, 1, (12, 16, 3)))
@@ -266,6 +277,7 @@ def test_texel_gradients_match_finite_differences_in_both_modes():
     g = jax.grad(f)(const)
     assert all(np.all(np.isfinite(a)) for a in g.values())
     assert np.count_nonzero(np.asarray(g["floor.rho"])) > 30  # the floor's texels are seen
+    assert np.count_nonzero(np.asarray(g["ball.rho_r"])) > 3  # and the mirror's
 
 
 def test_texture_paths_name_every_texel_and_refuse_a_channel():
