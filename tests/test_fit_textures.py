@@ -11,6 +11,8 @@ import fitting
 import jaxrt
 from fitting import cli
 
+pytestmark = pytest.mark.slow  # one set of fit programs, shared by the file's tests: about 1.5 min
+
 RNG = np.random.default_rng(3)
 TRUTH = RNG.uniform(0.1, 0.9, (4, 6, 3))
 BALL = [0.7, 0.3, 0.2]
@@ -49,7 +51,6 @@ def test_lm_recovers_every_texel_and_a_colour_beside_it(views):
     assert np.allclose(res.initial["floor.rho"], 0.5)
 
 
-@pytest.mark.slow
 def test_lbfgs_fits_textures_too(views):
     scenes, targets = views
     res = fitting.fit(scenes, targets, ["floor.rho", "ball.rho"], solver="lbfgs", max_steps=300)
@@ -58,7 +59,6 @@ def test_lbfgs_fits_textures_too(views):
     assert np.sqrt(np.mean((rec - TRUTH) ** 2)) < 2e-2
 
 
-@pytest.mark.slow
 def test_unseen_texels_stay_at_their_start_and_are_reported(tmp_path):
     # a floor 4x as wide as the view: its outer texel columns are out of every view
     s = jaxrt.scene_from_dict(view(EYES[0], 16, 12, floor_x=(-6.0, 12.0)))

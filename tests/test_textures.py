@@ -259,6 +259,7 @@ def _mirror_scene():
     return d
 
 
+@pytest.mark.slow  # 40 s of compiles (jvp, vjp and the forward program of a mirror scene)
 def test_texel_gradients_match_finite_differences_in_both_modes():
     """Every texel of a texture seen directly and in a mirror (``floor.rho``), and of a textured
     mirror weight (``ball.rho_r``), in float64: jax.grad and jax.jvp against central differences.

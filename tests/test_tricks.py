@@ -225,6 +225,7 @@ def _assert_equal_to_rounding(tricked, plain, keys):
         np.testing.assert_allclose(np.asarray(dim_p), np.asarray(dim), rtol=1e-10, atol=1e-13)
 
 
+@pytest.mark.slow  # 50 s; the README's command keeps the per-trick equality checks above
 def test_the_bundled_scene_renders_and_differentiates_the_same_without_the_tricks():
     """The default scene (Phong plastic, glass sphere, mirror floor) at a small size, in float64:
     the image and the loss gradient w.r.t. the four fitted parameters equal, to rounding, with
