@@ -254,6 +254,7 @@ def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
     stem = os.path.splitext(path)[0]
     folder = os.path.dirname(os.path.abspath(path))
     textures = {}
+    rel = lambda f: os.path.relpath(os.path.abspath(f), folder)
     for key, value in result.recovered.items():
         if not (isinstance(value, np.ndarray) and value.ndim == 3):
             continue
@@ -262,7 +263,6 @@ def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
         unseen = np.asarray(result.unseen.get(key, np.zeros(value.shape[:2], bool)))
         jaxrt.save_image(mask, np.repeat(unseen[..., None].astype(np.float64), 3, axis=2))
         written += [exr, mask]
-        rel = lambda f: os.path.relpath(os.path.abspath(f), folder)
         data["recovered"] = {**data["recovered"], key: rel(exr)}
         data["initial"] = {**data["initial"], key: np.asarray(result.initial[key]).reshape(-1, 3).mean(0).tolist()}
         textures[key] = {"shape": list(value.shape), "file": rel(exr), "unseen_mask": rel(mask),

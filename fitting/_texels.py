@@ -320,17 +320,17 @@ def _solve_lm(step, loss_fn, x0, max_steps, rtol, record, timing):
 def _solve_lbfgs(loss_fn, x0, lo, hi, fixed, max_steps, rtol, record, timing):
     """L-BFGS (optimistix) in unconstrained variables: ``x = lo + (hi - lo) sigmoid(u)`` for bounded
     unknowns, ``lo + exp(u)`` for those bounded below only; the unseen texels stay fixed."""
-    bounded = np.isfinite(np.asarray(hi))
-    lo_, hi_ = jnp.asarray(lo), jnp.where(jnp.asarray(bounded), hi, lo + 1.0)
-    span = hi_ - lo_
-    m = 1e-3 * span
-    xin = jnp.clip(x0, lo_ + m, jnp.where(jnp.asarray(bounded), hi_ - m, jnp.inf))
-    t = (xin - lo_) / span
-    u0 = jnp.where(jnp.asarray(bounded), jnp.log(t) - jnp.log1p(-t), jnp.log(jnp.maximum(xin - lo_, 1e-300)))
+    bounded = jnp.isfinite(hi)
+    kind = jnp.where(bounded, _params.INTERVAL, _params.POSITIVE)
+    span = jnp.where(bounded, hi - lo, 1.0)
+    xin = jnp.clip(x0, lo + 1e-3 * span, jnp.where(bounded, hi - 1e-3 * span, jnp.inf))  # strictly inside
+    t = (xin - lo) / span
+    u0 = jnp.where(bounded, jnp.log(t) - jnp.log1p(-t), jnp.log(jnp.maximum(xin - lo, 1e-300)))
+
+    top = jnp.where(bounded, hi, lo + 1.0)  # finite: an infinite hi would make forward's unused branch NaN
 
     def to_x(u):
-        x = jnp.where(jnp.asarray(bounded), lo_ + span * jax.nn.sigmoid(u), lo_ + jnp.exp(jnp.minimum(u, 700.0)))
-        return jnp.where(fixed, x0, x)
+        return jnp.where(fixed, x0, _params.forward(u, kind, lo, top))
 
     fn = lambda u, _: loss_fn(to_x(u))
     record(x0, float(loss_fn(x0)), np.nan, 0.0)
