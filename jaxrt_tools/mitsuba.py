@@ -30,6 +30,17 @@ Materials
     specular_transmittance=rho_t)``.  Mitsuba's diffuse and conductor are one-sided
     (black from the back), ours turn the normal to face the ray, hence ``twosided``.
     All-zero materials become black diffuse.
+Textures
+    A textured ``rho``, ``rho_r`` or ``rho_t`` -> a ``bitmap`` texture in that slot, with
+    ``raw`` (no conversion of the data given), ``filter_type: bilinear``, ``wrap_mode:
+    repeat``: our lookup. The image file is read and decoded by Mitsuba (``mi.Bitmap``, PNG
+    from sRGB to linear, EXR as stored), constant textures are made here, and ``scale``
+    multiplies the texels. Mitsuba's v = 0 is a bitmap's first (top) row, ours the bottom row:
+    the rectangle's and the PLY's ``(u, v)`` are ours, so their ``to_uv`` is ``(u, 1 - v)``;
+    spheres get a ``to_world`` whose local ``(x, y, z)`` is our ``(-z, -x, y)``, so Mitsuba's
+    ``(phi / 2 pi, theta / pi)`` is our ``(u, 1 - v)`` and no ``to_uv`` is needed. Triangles
+    and meshes carry their ``uv`` (inline, the triangle's default, or trimesh's
+    ``visual.uv``) in the PLY. A textured plane is an error (it is one for ours too).
 Lights
     point: ``intensity = power / (4 pi)`` (Mitsuba's radiance is intensity / r^2, ours
     ``L_i = power / (4 pi r^2)``).  directional: Mitsuba's ``direction`` is the way
@@ -105,8 +116,8 @@ _KEYS = {
     "sphere": {"center", "radius"},
     "plane": {"point", "normal"},
     "quad": {"corner", "edge1", "edge2"},
-    "triangle": {"vertices"},
-    "mesh": {"file", "vertices", "faces", "transform", "smooth"},
+    "triangle": {"vertices", "uv"},
+    "mesh": {"file", "vertices", "faces", "transform", "smooth", "uv"},
     "transform": {"scale", "rotate", "translate", "matrix"},
     "point": {"position", "power"},
     "directional": {"direction", "irradiance"},
@@ -189,12 +200,17 @@ def _used_materials(doc):
             for i, s in enumerate(doc.get("shapes", []))]
 
 
+def _nonzero(x):
+    """A colour with a non-zero channel, or a texture (taken as non-zero)."""
+    return isinstance(x, dict) or any(_rgb(x))
+
+
 def _is_diffuse(m):
-    return any(_rgb(m.get("rho", 0)))
+    return _nonzero(m.get("rho", 0))
 
 
 def _is_specular(m):
-    return any(_rgb(m.get("rho_r", 0))) or any(_rgb(m.get("rho_t", 0)))
+    return _nonzero(m.get("rho_r", 0)) or _nonzero(m.get("rho_t", 0))
 
 
 def _scene_size(doc, meshes):
@@ -210,7 +226,7 @@ def _scene_size(doc, meshes):
             pts.append(np.stack([c, c + e1, c + e2, c + e1 + e2]))
         elif t == "triangle":
             pts.append(np.asarray(s["vertices"], float))
-    pts += [v for v, _, _ in meshes]
+    pts += [m[0] for m in meshes]
     p = np.concatenate(pts)
     d = float(np.linalg.norm(p.max(0) - p.min(0)))
     return d if d > 0 else 1.0
@@ -262,12 +278,48 @@ def _sampler(doc, spp, seed):
 # ----------------------------------------------------------------------------- materials
 
 
-def _bsdf(name, m):
-    """Our material -> Mitsuba BSDF dict (see the module docstring)."""
+# Mitsuba's texture coordinates -> ours, per shape kind (``to_uv`` of the ``bitmap``). Mitsuba
+# reads a bitmap with v = 0 at its first (top) row; ours counts rows from the bottom (v = 0 at
+# the bottom row). The rectangle's and the PLY's (u, v) are ours, so v is mirrored; the sphere's
+# local frame (:func:`_sphere_frame`) makes Mitsuba's u ours and its v = 1 - ours, so nothing is.
+_TO_UV = {"quad": ((1, 0, 0), (0, -1, 1)), "mesh": ((1, 0, 0), (0, -1, 1)), "sphere": ((1, 0, 0), (0, 1, 0))}
+
+
+def _texture(value, where, base_dir, kind, mi):
+    """Our texture field (``{"texture": ..., "scale": ...}``) -> a Mitsuba ``bitmap`` texture.
+
+    The image is read and decoded by Mitsuba (PNG: sRGB to linear; EXR as stored); a constant
+    texture is made here; ``scale`` multiplies the texels. ``raw`` (no further conversion),
+    bilinear, repeat: our lookup (docs/scene-format.md, Textures)."""
+    if kind not in _TO_UV:
+        raise ValueError(f"{where}: a texture on a {kind}, which has no texture coordinates")
+    _check_keys(value, {"texture", "scale"}, where)
+    src = value["texture"]
+    if isinstance(src, str):
+        bmp = mi.Bitmap(os.path.join(base_dir, src))
+        lin = bmp.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
+        texels = np.array(lin, np.float64).reshape(bmp.height(), bmp.width(), 3)
+    else:
+        texels = np.broadcast_to(_rgb(src.get("value", 0), f"{where}.texture.value"),
+                                 (int(src["height"]), int(src["width"]), 3))
+    texels = texels * np.asarray(_rgb(value.get("scale", 1), f"{where}.scale"))
+    m = np.asarray(_TO_UV[kind], float)
+    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(texels, np.float32)), "raw": True,
+            "filter_type": "bilinear", "wrap_mode": "repeat",
+            "to_uv": mi.ScalarTransform3f(np.vstack([m, [0, 0, 1]]).tolist())}
+
+
+def _bsdf(name, m, kind="sphere", base_dir=".", mi=None):
+    """Our material -> Mitsuba BSDF dict (see the module docstring), for a shape of ``kind``
+    (the texture coordinates of a textured material)."""
     where = f"materials.{name}"
     _check_keys(m, _KEYS["material"], where)
-    rho, rho_s = _rgb(m.get("rho", 0), f"{where}.rho"), _rgb(m.get("rho_s", 0), f"{where}.rho_s")
-    rho_r, rho_t = _rgb(m.get("rho_r", 0), f"{where}.rho_r"), _rgb(m.get("rho_t", 0), f"{where}.rho_t")
+    tex = {k: _texture(m[k], f"{where}.{k}", base_dir, kind, mi)
+           for k in ("rho", "rho_r", "rho_t") if isinstance(m.get(k), dict)}
+    col = lambda k: [1.0, 1.0, 1.0] if k in tex else _rgb(m.get(k, 0), f"{where}.{k}")  # non-zero for the checks
+    rho, rho_s = col("rho"), _rgb(m.get("rho_s", 0), f"{where}.rho_s")
+    rho_r, rho_t = col("rho_r"), col("rho_t")
+    _spectrum = lambda c, k=None: tex[k] if k in tex else {"type": "rgb", "value": list(c)}  # noqa: E731
     eta = float(m.get("eta", 1.0))
     fresnel = m.get("fresnel", "exact" if "eta" in m else "none")
     if any(rho_s):
@@ -279,7 +331,7 @@ def _bsdf(name, m):
     if not eta > 0:
         raise ValueError(f"{where}.eta: must be > 0")
     if not (any(rho_r) or any(rho_t)):
-        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _spectrum(rho)}}
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _spectrum(rho, "rho")}}
     if any(rho):
         raise ValueError(f"{where}.rho: Mitsuba cannot mix diffuse with rho_r/rho_t "
                          "the way ours adds them")
@@ -288,10 +340,10 @@ def _bsdf(name, m):
             raise ValueError(f"{where}.rho_t: refraction without Fresnel weights has no "
                              "Mitsuba equivalent")
         return {"type": "twosided", "bsdf": {"type": "conductor", "material": "none",
-                                             "specular_reflectance": _spectrum(rho_r)}}
+                                             "specular_reflectance": _spectrum(rho_r, "rho_r")}}
     return {"type": "dielectric", "int_ior": eta, "ext_ior": 1.0,
-            "specular_reflectance": _spectrum(rho_r),
-            "specular_transmittance": _spectrum(rho_t)}
+            "specular_reflectance": _spectrum(rho_r, "rho_r"),
+            "specular_transmittance": _spectrum(rho_t, "rho_t")}
 
 
 # ----------------------------------------------------------------------------- meshes
@@ -331,12 +383,15 @@ def _mesh_arrays(s, where, base_dir):
         v, f = np.asarray(s["vertices"], float), np.array([[0, 1, 2]])
         if v.shape != (3, 3):
             raise ValueError(f"{where}.vertices: expected three points")
-        return v, f, None
+        return v, f, None, np.asarray(s.get("uv", [[0, 0], [1, 0], [0, 1]]), float)
     if ("file" in s) == ("vertices" in s or "faces" in s):
         raise ValueError(f"{where}: give either file or vertices and faces")
+    uv = None
     if "file" in s:
         tm = trimesh.load(os.path.join(base_dir, s["file"]), force="mesh")
         v, f = np.asarray(tm.vertices, float), np.asarray(tm.faces, np.int64)
+        if getattr(tm.visual, "uv", None) is not None:
+            uv = np.asarray(tm.visual.uv, float)
     else:
         v, f = np.asarray(s["vertices"], float), np.asarray(s["faces"], np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
@@ -346,7 +401,11 @@ def _mesh_arrays(s, where, base_dir):
     n = None
     if s.get("smooth", False):
         n = np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals, float)
-    return v, f, n
+    if "uv" in s:
+        uv = np.asarray(s["uv"], float)
+    if uv is not None and uv.shape != (len(v), 2):
+        raise ValueError(f"{where}.uv: expected one (u, v) per vertex")
+    return v, f, n, uv
 
 
 _MESH_DIR = None
@@ -360,13 +419,16 @@ def _mesh_dir():
     return _MESH_DIR
 
 
-def _write_ply(v, f, n):
+def _write_ply(v, f, n, uv=None):
     """Write a binary PLY (named by its content hash) and return its path."""
     props = "property float x\nproperty float y\nproperty float z\n"
     cols = [v]
     if n is not None:
         props += "property float nx\nproperty float ny\nproperty float nz\n"
         cols.append(n)
+    if uv is not None:
+        props += "property float u\nproperty float v\n"
+        cols.append(uv)
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}"
               f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
     verts = np.ascontiguousarray(np.hstack(cols), "<f4").tobytes()
@@ -417,12 +479,15 @@ def _shapes(doc, base_dir, mi):
         if t not in ("sphere", "plane", "quad", "triangle", "mesh"):
             raise ValueError(f"{where}.type: unknown shape type {t!r}")
         _check_keys(s, _KEYS[t] | {"type", "material"}, where)
-        bsdf = _bsdf(s.get("material"), _material(doc, s.get("material"), where))
+        kind = "mesh" if t == "triangle" else t
+        bsdf = _bsdf(s.get("material"), _material(doc, s.get("material"), where), kind, base_dir, mi)
         if t == "sphere":
             if not float(s["radius"]) > 0:
                 raise ValueError(f"{where}.radius: must be > 0")
-            d = {"type": "sphere", "center": _vec(s["center"], f"{where}.center").tolist(),
-                 "radius": float(s["radius"])}
+            c, r = _vec(s["center"], f"{where}.center"), float(s["radius"])
+            m = np.eye(4)  # Mitsuba's local (x, y, z) = our (-z, -x, y), see _TO_UV
+            m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = (0, 0, -r), (-r, 0, 0), (0, r, 0), c
+            d = {"type": "sphere", "to_world": mi.ScalarTransform4f(m.tolist())}
         elif t in ("quad", "plane"):
             if t == "quad":
                 c, e1, e2 = (_vec(s[k], f"{where}.{k}") for k in ("corner", "edge1", "edge2"))
@@ -441,8 +506,8 @@ def _shapes(doc, base_dir, mi):
             m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = u, v, n, centre
             d = {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist())}
         else:
-            v, f, nrm = next(meshes)
-            d = {"type": "ply", "filename": _write_ply(v, f, nrm), "face_normals": nrm is None}
+            v, f, nrm, uv = next(meshes)
+            d = {"type": "ply", "filename": _write_ply(v, f, nrm, uv), "face_normals": nrm is None}
         d["bsdf"] = bsdf
         out[f"shape_{i}"] = d
     return out, size

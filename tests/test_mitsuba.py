@@ -312,3 +312,61 @@ def test_triangle_meshes_flat_and_smooth(tmp_path, record_property):
     assert s["over_1e-3"] <= 0.01 * s["pixels"]
     assert s["over_1e-4"] <= 0.01 * s["pixels"]
     assert s["rms"] < 2e-5
+
+
+# ----------------------------------------------------------------------------- (6) textures
+
+
+@pytest.mark.parametrize("kind", ["quad", "sphere", "mesh"])
+def test_textured_quad_sphere_and_mesh(tmp_path, record_property, kind):
+    """A textured diffuse ``rho`` on each kind with texture coordinates, under a point and a
+    directional light (direct integrator, centre sampler). Mitsuba reads and decodes the image
+    itself (``mi.Bitmap``: the PNG from sRGB, the EXR as stored) and looks it up with ``bitmap``
+    (``raw``, bilinear, repeat); the bridge matches the UV conventions: ``to_uv = (u, 1 - v)`` on
+    the rectangle and the PLY (Mitsuba's v = 0 is a bitmap's top row, ours its bottom row), and a
+    sphere frame whose local ``(x, y, z)`` is our ``(-z, -x, y)``, which makes Mitsuba's
+    ``(phi / 2 pi, theta / pi)`` equal to our ``(u, 1 - v)``. The textures are random (any flip,
+    shift or seam difference changes the image by about 0.1), with bilinear weights that wrap at
+    the borders (the quad's edges, the sphere's seam); the mesh is a UV sphere with per-vertex ``uv`` inline and its seam kept. Same
+    tolerances as the untextured diffuse scenes (float32 against float64, shadow-ray offsets)."""
+    import trimesh
+
+    from jaxrt.io import save_image
+
+    rng = np.random.default_rng(7)
+    texels = rng.uniform(0.05, 0.95, (6, 8, 3))
+    if kind == "sphere":  # 8-bit sRGB PNG with alpha, decoded on both sides
+        import skimage.io
+        rgba = np.concatenate([np.round(texels * 255), np.full((6, 8, 1), 128)], axis=2).astype(np.uint8)
+        skimage.io.imsave(tmp_path / "t.png", rgba, check_contrast=False)
+        tex = {"texture": "t.png", "scale": [1.0, 0.9, 0.8]}
+    else:
+        save_image(tmp_path / "t.exr", texels)
+        tex = {"texture": "t.exr", "scale": [1.0, 0.9, 0.8]}
+    if kind == "quad":
+        shape = {"type": "quad", "corner": [-1.5, -0.55, -0.5], "edge1": [2, 0, 0], "edge2": [0, 1.4, 0]}
+    elif kind == "sphere":
+        shape = {"type": "sphere", "center": [0, 0.4, 0], "radius": 0.6}
+    else:
+        m = trimesh.creation.uv_sphere(radius=0.6, count=[16, 16])
+        v = np.asarray(m.vertices)
+        uv = np.stack([0.5 + np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi),
+                       0.5 + np.arcsin(np.clip(v[:, 1] / 0.6, -1, 1)) / np.pi], axis=1)
+        shape = {"type": "mesh", "vertices": (v + [0, 0.4, 0]).tolist(), "faces": m.faces.tolist(),
+                 "uv": (2 * uv).tolist()}  # twice round: the lookups repeat
+    doc = {"camera": {"eye": [0.2, 0.9, 2.2], "look_at": [0, 0.4, 0], "up": [0, 1, 0], "fov": 45,
+                      "width": 48, "height": 36},
+           "render": {"spp": 1, "sampler": "center", "max_depth": 0},
+           "materials": {"wood": {"rho": tex}},
+           "shapes": [dict(shape, material="wood")],
+           "lights": [{"type": "point", "position": [1.5, 3, 2.5], "power": 600},
+                      {"type": "directional", "direction": [-1, 2, 1.5], "irradiance": 0.8}]}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=tmp_path)
+    flat = mitsuba(dict(doc, materials={"wood": {"rho": [0.5, 0.45, 0.4]}}), base_dir=tmp_path)
+    s = stats(a, b)
+    s["shape_pixels"] = int((b.max(-1) > 0).sum())
+    s["texture_pixels"] = int((np.abs(b - flat).max(-1) > 1e-3).sum())
+    report(record_property, f"texture_{kind}", s)
+    assert s["texture_pixels"] > 0.8 * s["shape_pixels"] > 0.1 * s["pixels"]  # the texture is what it shows
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["rms"] < 2e-5

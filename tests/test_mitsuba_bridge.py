@@ -292,10 +292,15 @@ def test_integrator_and_depth_mapping():
     ({"ambient": 0.1}, "ambient"),
     ({"background": 0.1}, "background"),
     ({"format": 2}, "format"),
+    ({"materials": {"m": {"rho_s": {"texture": {"width": 2, "height": 2}}}}}, "materials.m.rho_s"),
+    ({"materials": {"m": {"rho": {"texture": {"width": 2, "height": 2}, "gain": 2}}}}, "materials.m.rho.gain"),
+    ({"materials": {"m": {"rho": {"texture": {"width": 2, "height": 2}}}}, "plane": True}, "materials.m.rho"),
 ])
 def test_inexpressible_scenes_raise(change, field):
     doc = {"camera": CAM, "materials": {"m": {"rho": 0.5}},
            "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "m"}]}
+    if change.pop("plane", False):  # a textured plane: no texture coordinates
+        doc["shapes"] = [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "m"}]
     doc.update(change)
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
         jm.to_mitsuba(doc)
