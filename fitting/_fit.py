@@ -731,7 +731,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
         render_kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
         try:
             return _texels.fit_textures(scenes, tgts, sqrtws, plist, comps, solver=solver, init=init, bounds=bounds,
-                                        max_steps=int(max_steps), rtol=rtol, render_kw=render_kw, prior=prior,
+                                        max_steps=int(max_steps), rtol=rtol, atol=atol, render_kw=render_kw, prior=prior,
                                         callback=callback, t0=t0, warnings=warnings)
         except ValueError as e:
             if isinstance(e, FitError):

@@ -2,13 +2,17 @@
 them), so nothing here forms a Jacobian.
 
 * ``"lm"`` (the default): projected, matrix-free Levenberg-Marquardt. Each step solves
-  ``(J_F^T J_F + mu d I) delta = -g_F`` by conjugate gradients (lineax ``CG``) on products with
-  ``J`` (``jax.linearize``, forward mode) and ``J^T`` (its transpose), over the free unknowns
-  ``F`` (those not held at a bound by the gradient, and no unseen texel); ``d`` is the mean of
-  ``diag(J^T J)`` (estimated from one product with a random sign vector), so that ``mu`` is
-  scale-free. The step is clipped into the box and kept where it lowers the loss (``mu``
-  falls), else ``mu`` grows and the step is solved again. One compiled program per scene
-  structure holds the render, its linearization, the transpose and the whole CG loop.
+  ``(J_F^T J_F + mu D) delta = -g_F`` by conjugate gradients (lineax ``CG``, preconditioned with
+  ``D^-1``) on products with ``J`` (``jax.linearize``, forward mode) and ``J^T`` (its transpose),
+  over the free unknowns ``F`` (seen, and not held at a bound by the gradient). ``D`` is
+  ``diag(J^T J)`` by probing (:func:`_probes`: nine products for any texture size), floored at
+  ``DIAG_FLOOR`` of its largest entry: Marquardt's scale-free damping, and a Jacobi
+  preconditioner that lets CG converge for texels seen weakly (in shadow, at grazing angles, in
+  a mirror) as fast as for the others. The step is clipped into the box and kept where it lowers
+  the loss (``mu`` falls), else ``mu`` grows and the step is solved again. The whole step (the
+  render of every view, one ``render_batch`` where the views share a structure, its
+  linearization and transpose, the probes and the CG loop) is one compiled program, which also
+  returns the loss: nothing else is compiled for an LM fit.
 * ``"lbfgs"``: optimistix's L-BFGS on ``0.5 |r|^2`` in the unconstrained variables of
   :mod:`fitting._params` (a sigmoid into the bounds), the render's gradient by reverse mode.
 
@@ -19,11 +23,14 @@ and is reported. ``prior``: ``"smooth"`` adds ``sqrt(w) (t_a - t_b)`` for every 
 neighbouring texels, ``"tv"`` adds ``sqrt(w) ((t_a - t_b)^2 + eps^2)^(1/4)`` (a smoothed total
 variation, ``eps = 1e-3``), so the loss gains ``0.5 w sum (t_a - t_b)^2`` or about
 ``0.5 w sum |t_a - t_b|``.
+
+An LM fit that runs longer than ``PROGRESS_AFTER_S`` shows a tqdm bar (steps, loss) on stderr.
 """
 
 from __future__ import annotations
 
 import functools
+import sys
 import time
 from typing import Any, Mapping, Optional, Sequence
 
@@ -32,6 +39,7 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+from tqdm import tqdm
 
 import jaxrt
 
@@ -44,6 +52,8 @@ PRIORS = ("smooth", "tv")
 TV_EPS = 1e-3
 CG_STEPS = 200  # conjugate-gradient iterations per LM step at most
 CG_RTOL = 1e-6
+DIAG_FLOOR = 1e-8  # of the largest diagonal entry of J^T J: the smallest damping and preconditioner entry
+PROGRESS_AFTER_S = 5.0  # an LM fit shows a progress bar once it has run this long
 
 
 def texture_paths(paths: Sequence[str], scene_params: Mapping[str, Any]) -> list[str]:
@@ -157,6 +167,39 @@ def _prior_residuals(spec, x, tv, sqrt_w):
     return jnp.concatenate(out) if out else jnp.zeros((0,), x.dtype)
 
 
+def _probes(spec) -> np.ndarray:
+    """Probe vectors (P, n) whose products with ``J^T J`` give its diagonal: texels coloured by
+    ``(row % 3, column % 3)`` (all channels of a colour in one probe: the channels of a texel
+    share no residual), so that two texels of one probe are at least 3 apart and share no pixel
+    where a pixel's footprint spans at most two texels (a bilinear lookup reads a 2x2 block; a
+    wider footprint, a mirror or a scalar's coupling only adds to the estimate, which serves as
+    damping and preconditioner); one probe per scalar unknown."""
+    tex, names, n_texels = spec
+    n = n_texels + len(names)
+    out = np.zeros(((9 if tex else 0) + len(names), n))
+    for path, (h, w, c), o in tex:
+        colour = (np.arange(h)[:, None] % 3) * 3 + np.arange(w)[None, :] % 3
+        flat = np.repeat(colour[:, :, None], c, axis=2).ravel()
+        out[flat, o + np.arange(h * w * c)] = 1.0
+    for k in range(len(names)):
+        out[(9 if tex else 0) + k, n_texels + k] = 1.0
+    return out
+
+
+BATCH_OPTIONS = ("spp", "max_depth", "sampler", "seed", "fresnel", "branching", "capacity")
+
+
+def _batchable(scenes, opts) -> bool:
+    """Whether the views render as one :func:`jaxrt.render_batch`: several scenes of one
+    structure (shapes, materials, lights, image size and settings; other cameras or values)
+    and only the render options it takes (no ``accel``, no ``tile``)."""
+    if len(scenes) < 2 or set(opts) - set(BATCH_OPTIONS):
+        return False
+    first, struct = scenes[0], jax.tree.structure(scenes[0])
+    return all(jax.tree.structure(s) == struct and all(
+        np.shape(a) == np.shape(b) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(s))) for s in scenes[1:])
+
+
 @functools.lru_cache(maxsize=8)
 def _programs(keys: tuple, spec: tuple, kw: tuple):
     """The compiled programs of a texture fit: ``loss``, ``seen`` and the LM ``step``, for the
@@ -165,9 +208,15 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
     compiles nothing."""
     scenes = [k.scene for k in keys]
     opts = dict(kw)
+    probes = jnp.asarray(_probes(spec))
+
+    batched = _batchable(scenes, opts)
 
     def data(x, tgts, sws):
         vals = _values(spec, x)
+        if batched:  # one vmapped render of every view: one render's program to compile, not one per view
+            images = jaxrt.render_batch(scenes, vals, **opts)
+            return jnp.concatenate([(w * (images[i] - t)).ravel() for i, (t, w) in enumerate(zip(tgts, sws))])
         return jnp.concatenate([(w * (jaxrt.render(s, vals, **opts) - t)).ravel() for s, t, w in zip(scenes, tgts, sws)])
 
     def residuals(x, a):
@@ -175,37 +224,61 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
 
     loss = jax.jit(lambda x, a: 0.5 * jnp.sum(residuals(x, a) ** 2))
 
+    def on_data(r):
+        """True for the residuals of the views (then come the prior's)."""
+        n_prior = sum((h * (w - 1) + (h - 1) * w) * c for _, (h, w, c), _ in spec[0])
+        return jnp.arange(r.shape[0]) < r.shape[0] - n_prior
+
+    def signs(r):
+        return jnp.where(jax.random.bernoulli(jax.random.key(1), 0.5, r.shape), 1.0, -1.0).astype(r.dtype)
+
     @jax.jit
     def seen(x, a):
-        r, jvp = jax.linearize(lambda x: data(x, a["tgts"], a["sws"]), x)
+        """Which unknowns some residual of the data depends on: ``|J_data^T 1| + |J_data^T s| > 0``
+        (``s`` random signs; the prior's residuals left out)."""
+        r, jvp = jax.linearize(lambda x: residuals(x, a), x)
         vjp = jax.linear_transpose(jvp, x)
-        s = jnp.where(jax.random.bernoulli(jax.random.key(1), 0.5, r.shape), 1.0, -1.0).astype(r.dtype)
-        return (jnp.abs(vjp(jnp.ones_like(r))[0]) + jnp.abs(vjp(s)[0])) > 0
+        m = on_data(r)
+        ones, s = jax.vmap(lambda v: vjp(v)[0])(jnp.stack([jnp.where(m, 1.0, 0.0).astype(r.dtype), jnp.where(m, signs(r), 0.0)]))
+        return (jnp.abs(ones) + jnp.abs(s)) > 0
 
     @jax.jit
     def step(x, mu, a):
-        lo, hi, fixed = a["lo"], a["hi"], a["fixed"]
+        """At ``x``: the loss, the norm of the projected gradient, the seen unknowns, and the
+        LM candidate for the damping ``mu``."""
+        lo, hi = a["lo"], a["hi"]
         r, jvp = jax.linearize(lambda x: residuals(x, a), x)
         vjp = jax.linear_transpose(jvp, x)
         jt = lambda v: vjp(v)[0]
-        g = jt(r)
-        # free: not fixed (unseen), and not held at a bound by the gradient
-        free = ~fixed & ~((x <= lo) & (g > 0)) & ~((x >= hi) & (g < 0))
-        z = jnp.where(jax.random.bernoulli(jax.random.key(0), 0.5, x.shape), 1.0, -1.0).astype(x.dtype)
-        z = jnp.where(free, z, 0.0)
-        scale = jnp.sum(jvp(z) ** 2) / jnp.maximum(jnp.sum(free), 1)  # mean diag(J^T J) over the free unknowns
-        lam = mu * jnp.where(scale > 0, scale, 1.0)
+        # every product with J^T but those of the CG loop in one batched transpose (one copy of
+        # the transposed render to compile): the gradient, the seen test (as in ``seen``) and
+        # the probes of diag(J^T J) (_probes: one per colour class)
+        m = on_data(r)
+        cots = jnp.concatenate([jnp.stack([r, jnp.where(m, 1.0, 0.0).astype(r.dtype), jnp.where(m, signs(r), 0.0)]),
+                                jax.vmap(jvp)(probes)])
+        out = jax.vmap(jt)(cots)
+        g, seen = out[0], (jnp.abs(out[1]) + jnp.abs(out[2])) > 0
+        # free: seen, and not held at a bound by the gradient
+        free = seen & ~((x <= lo) & (g > 0)) & ~((x >= hi) & (g < 0))
         mask = lambda v: jnp.where(free, v, 0.0)
-        op = lx.FunctionLinearOperator(lambda v: mask(jt(jvp(mask(v)))) + lam * v,
+        # the diagonal, floored so that a barely seen unknown is damped and preconditioned
+        # like a weakly seen one
+        d = jnp.abs(jnp.sum(probes * out[3:], axis=0))
+        d = jnp.where(free, jnp.maximum(d, DIAG_FLOOR * jnp.max(jnp.where(free, d, 0.0))), 1.0)
+        d = jnp.where(d > 0, d, 1.0)
+        # Marquardt's damping (mu diag(J^T J)); CG preconditioned with the inverse diagonal (Jacobi)
+        op = lx.FunctionLinearOperator(lambda v: mask(jt(jvp(mask(v)))) + mu * d * v,
                                        jax.ShapeDtypeStruct(x.shape, x.dtype), tags=lx.positive_semidefinite_tag)
-        sol = lx.linear_solve(op, -mask(g), lx.CG(rtol=CG_RTOL, atol=0.0, max_steps=CG_STEPS), throw=False)
-        return jnp.clip(x + mask(sol.value), lo, hi), jnp.linalg.norm(mask(g))
+        pre = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1.0 / ((1.0 + mu) * d)), lx.positive_semidefinite_tag)
+        sol = lx.linear_solve(op, -mask(g), lx.CG(rtol=CG_RTOL, atol=0.0, max_steps=CG_STEPS), throw=False,
+                              options={"preconditioner": pre})
+        return 0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), seen, jnp.clip(x + mask(sol.value), lo, hi)
 
     return loss, seen, step
 
 
 def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bounds, max_steps: int, rtol: float,
-                 render_kw: dict, prior, callback, t0: float, warnings: list):
+                 atol: float, render_kw: dict, prior, callback, t0: float, warnings: list):
     """The fit of :func:`fitting.fit` when a path names a texture (see the module docstring)."""
     from ._fit import FitResult, Iteration
 
@@ -228,18 +301,6 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
             "tv": jnp.asarray(kind == "tv"), "sqrt_w": jnp.asarray(np.sqrt(weight), dtype),
             "lo": jnp.asarray(layout.lo, dtype), "hi": jnp.asarray(layout.hi, dtype)}
     timing: dict = {"compile": {}}
-    tc = time.perf_counter()
-    seen = np.asarray(seen_p(x0, args))
-    timing["compile"]["seen (first call)"] = time.perf_counter() - tc
-    unseen = ~seen[: layout.n_texels]
-    if not seen[: layout.n_texels].any():
-        raise FitError(f"no view sees any texel of {', '.join(tex_paths)}: is the textured surface in view and lit?")
-    for k, c in enumerate(comps):
-        if not seen[layout.n_texels + k]:
-            raise FitError(f"no pixel depends on {c.name} at the start; {_params.hint(c.base)}")
-    args["fixed"] = jnp.asarray(~seen)
-    loss_fn = lambda x: loss_p(x, args)
-
     hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
 
     def record(x, loss, gnorm, step):
@@ -249,11 +310,27 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
             callback(Iteration(len(hist["loss"]) - 1, float(loss), float(gnorm), float(step),
                                hist["elapsed"][-1], layout.by_path(np.asarray(x))))
 
+    def check(seen) -> np.ndarray:
+        """The unseen texels (at the start); an error if no texel, or a scalar, is seen."""
+        seen = np.asarray(seen)
+        if not seen[: layout.n_texels].any():
+            raise FitError(f"no view sees any texel of {', '.join(tex_paths)}: is the textured surface in view and lit?")
+        for k, c in enumerate(comps):
+            if not seen[layout.n_texels + k]:
+                raise FitError(f"no pixel depends on {c.name} at the start; {_params.hint(c.base)}")
+        return ~seen[: layout.n_texels]
+
     t_solve = time.perf_counter()
     if solver == "lm":
-        x, result = _solve_lm(lambda x, mu: step_p(x, mu, args), loss_fn, x0, max_steps, rtol, record, timing)
+        x, result, unseen = _solve_lm(lambda x, mu: step_p(x, mu, args), x0, max_steps, rtol, atol, record, timing,
+                                      check)
     else:
-        x, result = _solve_lbfgs(loss_fn, x0, args["lo"], args["hi"], args["fixed"], max_steps, rtol, record, timing)
+        tc = time.perf_counter()
+        seen = np.asarray(seen_p(x0, args))
+        timing["compile"]["seen (first call)"] = time.perf_counter() - tc
+        unseen = check(seen)
+        x, result = _solve_lbfgs(lambda x: loss_p(x, args), x0, args["lo"], args["hi"], jnp.asarray(~seen),
+                                 max_steps, rtol, record, timing)
     timing["solve_s"] = time.perf_counter() - t_solve
     x = np.asarray(x, np.float64)
     n_unseen = int(unseen.sum())
@@ -282,28 +359,35 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
         residual_images=images, history_values=hist["values"], edge_grad=[], timing=timing, unseen=masks)
 
 
-def _solve_lm(step, loss_fn, x0, max_steps, rtol, record, timing):
+def _solve_lm(step, x0, max_steps, rtol, atol, record, timing, check):
+    """Projected LM with one program (``step``: the loss and gradient at a point and the candidate
+    from it). The candidate's own candidate is computed with the next damping as if it were
+    accepted, so an accepted step costs one call; a rejected one a second call from the kept
+    point. Stops (Cauchy, as optimistix) when an accepted step lowers the loss by at most
+    ``atol + rtol * loss`` or moves no unknown by more than ``atol + rtol * max |x|``. Returns the
+    solution, the result and the unseen texels (at the start)."""
+    mu = 1e-4
     tc = time.perf_counter()
-    loss = float(loss_fn(x0))
-    timing["compile"]["loss (first call)"] = time.perf_counter() - tc
-    x, mu = x0, 1e-4
-    record(x, loss, np.nan, 0.0)
-    first = True
+    loss, gnorm, seen, cand = step(x0, mu)
+    timing["compile"]["lm step (first call)"] = time.perf_counter() - tc
+    unseen = check(seen)
+    x, loss = x0, float(loss)
+    record(x, loss, gnorm, 0.0)
     result = "nonlinear_max_steps_reached"
+    # a progress bar on stderr, shown once the fit has taken PROGRESS_AFTER_S
+    bar = tqdm(total=max_steps, desc="texture fit (LM steps)", unit="step", leave=False, file=sys.stderr,
+               delay=PROGRESS_AFTER_S)
     try:
         for _ in range(max_steps):
-            tc = time.perf_counter()
-            x_new, gnorm = step(x, mu)
-            if first:
-                timing["compile"]["lm step (first call)"] = time.perf_counter() - tc
-                first = False
-            new = float(loss_fn(x_new))
-            moved = float(jnp.max(jnp.abs(x_new - x)))
+            nxt = max(mu / 4.0, 1e-9)
+            new, g_new, _, cand_next = step(cand, nxt)
+            new = float(new)
+            moved = float(jnp.max(jnp.abs(cand - x)))
             if np.isfinite(new) and new <= loss:
-                done = loss - new <= rtol * loss or moved <= 1e-9 or new == 0.0
-                x, loss = x_new, new
-                mu = max(mu / 4.0, 1e-9)
-                record(x, loss, float(gnorm), moved)
+                done = (loss - new <= atol + rtol * loss or new == 0.0
+                        or moved <= atol + rtol * float(jnp.max(jnp.abs(cand))))
+                x, loss, mu, cand = cand, new, nxt, cand_next
+                record(x, loss, float(g_new), moved)
                 if done:
                     result = "successful"
                     break
@@ -312,9 +396,14 @@ def _solve_lm(step, loss_fn, x0, max_steps, rtol, record, timing):
                 if mu > 1e8:
                     result = "successful"  # no step lowers the loss: a (bounded) minimum
                     break
+                cand = step(x, mu)[3]
+            bar.set_postfix(loss=f"{loss:.3e}", refresh=False)
+            bar.update(1)
     except KeyboardInterrupt:
         result = "interrupted"
-    return x, result
+    finally:
+        bar.close()
+    return x, result, unseen
 
 
 def _solve_lbfgs(loss_fn, x0, lo, hi, fixed, max_steps, rtol, record, timing):

@@ -665,6 +665,110 @@ ax[1].set_title("start  |  target  |  render with the recovered material", fonts
 plt.tight_layout(); plt.show()'''),
 ]
 
+# ============================================================================= 6. textures
+
+TEXTURES = [
+    md("""
+# 6. Textures, fitted per texel
+
+Any colour field of a material (`rho`, `rho_s`, `rho_r`, `rho_t`) can be a texture: an image file (PNG,
+sRGB-decoded; EXR, linear) or a constant texture of a given size to fit from. A texture is one parameter of shape
+`(H, W, 3)`, rows from the top (`floor.rho`), looked up bilinearly between texel centres with repeat wrap, at
+every depth (here also in a mirror). This notebook puts a photograph from scikit-image's bundled data on a floor,
+renders it from three views, and recovers every texel from those images, starting from a flat grey.
+
+With thousands of unknowns, forward-mode Jacobians do not scale; `fitting.fit` uses a matrix-free, projected
+Levenberg-Marquardt for textures: each step solves the damped normal equations by conjugate gradients on the
+render's `jvp` and its transpose (lineax), with the texels kept in [0, 1]."""),
+    code(SETUP + '''
+import skimage.data, skimage.transform
+from IPython.display import Markdown, display
+import fitting'''),
+    code('''
+TW = W // 4; TH = TW * 3 // 4  # texels: 16x12 in CI, 40x30 at the interactive size (about 2 pixels a texel)
+# the photograph (cropped to 4:3) as the floor's albedo: its sRGB values read as linear albedo, kept off 0 and 1
+photo = skimage.data.astronaut()[20:404]
+truth = np.clip(skimage.transform.resize(photo, (TH, TW), anti_aliasing=True), 0.02, 0.98)
+
+def view(eye):
+    return jaxrt.scene_from_dict({
+        "camera": {"eye": eye, "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 50, "width": W, "height": H},
+        "render": {"spp": 4, "sampler": "stratified", "max_depth": 2}, "ambient": 1.0, "background": [0.35, 0.45, 0.6],
+        "materials": {"floor": {"rho": {"texture": {"width": TW, "height": TH, "value": 0.5}}},
+                      "card": {"rho": 0.8}, "mirror": {"rho_r": 0.9}},
+        "shapes": [
+            {"type": "quad", "corner": [-1, 0, 0.75], "edge1": [2, 0, 0], "edge2": [0, 0, -1.5], "material": "floor"},
+            {"type": "quad", "corner": [-0.7, 0.02, 0.1], "edge1": [0.45, 0, 0], "edge2": [0, 0, -0.45], "material": "card"},
+            {"type": "sphere", "center": [0.55, 0.25, -0.35], "radius": 0.25, "material": "mirror"}],
+        "lights": [{"type": "point", "position": [0.5, 3, 1.5], "power": 150}],
+    })
+
+views = [view(e) for e in ([0, 1.7, 1.2], [-1.3, 1.5, 0.5], [1.0, 1.6, -0.9])]
+print("parameters:", {k: np.shape(v) for k, v in jaxrt.parameters(views[0]).items() if k.startswith("floor.rho")})
+t0 = time.perf_counter()
+targets = [np.asarray(jaxrt.render(v, {"floor.rho": truth})) for v in views]
+print(f"three targets in {time.perf_counter() - t0:.1f} s (the first compiles; the others are the same program)")
+show(targets, ["view 0", "view 1", "view 2"])'''),
+    md("""
+The three views share the scene's materials (one `floor.rho`); they differ only in the camera, so the fit renders
+them as one batch (`jaxrt.render_batch`: one program). The sphere is a mirror: the floor it shows is seen at depth 2
+and counts in the fit too. The white card lies on the floor and hides the texels under it from every view."""),
+    code('''
+history = []  # the texture after every step (the callback sees the current values)
+result = fitting.fit(views, targets, ["floor.rho"], callback=lambda it: history.append(it.values["floor.rho"]))
+rec, unseen = result.recovered["floor.rho"], result.unseen["floor.rho"]
+seen = ~unseen
+texel_rmse = [np.sqrt(np.mean((h - truth)[seen] ** 2)) for h in history]  # over the texels some view sees
+print(f"{result.solver}: {result.result} after {result.steps} steps, {result.wall_time_s:.1f} s "
+      f"(of which compiling the step: {result.timing['compile']['lm step (first call)']:.1f} s)")
+print(f"texel RMSE over the {seen.sum()} seen texels: {texel_rmse[-1]:.2e};  unseen texels: {unseen.sum()} of {unseen.size}")
+print("warnings:", *result.warnings, sep="\\n  ")'''),
+    code('''
+fig, ax = plt.subplots(1, 5, figsize=(16, 2.9), gridspec_kw={"width_ratios": [1.1, 1.1, 1.1, 1.1, 1.3]})
+for a, im, t in zip(ax, (truth, rec, np.abs(rec - truth).max(axis=2), unseen),
+                    ("true texture", "recovered", "|recovered - true| (max over RGB)", "unseen texels (left at 0.5)")):
+    a.imshow(im if im.ndim == 3 else im, cmap=None if im.ndim == 3 else "magma", interpolation="nearest")
+    a.set_title(t, fontsize=9); a.axis("off")
+ax[4].semilogy(result.loss_history, "o-", ms=3, label="loss 0.5 Σ r²")
+ax[4].semilogy(texel_rmse, "s-", ms=3, label="texel RMSE (seen texels)")
+ax[4].set_xlabel("LM step"); ax[4].set_title("convergence", fontsize=9); ax[4].grid(alpha=0.3, which="both")
+ax[4].legend(fontsize=8)
+plt.tight_layout(); plt.show()'''),
+    md("""
+The texture is shown as stored (its values as albedo, no display transform). Texels that no view sees, here under
+the card, get no residual: the fit leaves them at their start and reports them (`result.unseen`, and from the
+command line a mask PNG beside the fitted EXR). The texels next to them are seen only through the edge of their
+bilinear footprint, so the images determine them weakly: that is where the fit converges last (the remaining
+error), and where noise moves the texture most (below, also at the foot of the sphere). Each LM step solves its
+normal equations by conjugate gradients preconditioned with `diag(JᵀJ)`, so texels seen weakly but clearly (in
+shadow, at grazing angles, in the mirror) converge as fast as the others.
+
+## Noise and a prior
+
+From noisy targets, each texel is estimated from the few pixels that see it. A total-variation prior
+(`prior=("tv", w)`, on the command line `--prior tv=W`) adds residuals on the differences of neighbouring texels;
+its kind and weight are values in the compiled programs, so these fits compile nothing new."""),
+    code('''
+rng = np.random.default_rng(0)
+sigma = 0.05 * np.mean(targets)  # 5% of the mean radiance, per pixel and channel
+noisy = [t + rng.normal(0, sigma, t.shape) for t in targets]
+rows = []
+for prior in (None, ("tv", 1e-3)):
+    r = fitting.fit(views, noisy, ["floor.rho"], prior=prior)
+    e = np.sqrt(np.mean((r.recovered["floor.rho"] - truth)[seen] ** 2))
+    rows.append((prior, r, e))
+    print(f"prior {prior}: {r.steps} steps, {r.wall_time_s:.1f} s, texel RMSE {e:.3e}")
+fig, ax = plt.subplots(1, 3, figsize=(10, 2.8))
+for a, im, t in zip(ax, (truth, rows[0][1].recovered["floor.rho"], rows[1][1].recovered["floor.rho"]),
+                    ("true", f"5% noise, no prior (RMSE {rows[0][2]:.3f})", f"tv 1e-3 (RMSE {rows[1][2]:.3f})")):
+    a.imshow(np.clip(im, 0, 1), interpolation="nearest"); a.set_title(t, fontsize=9); a.axis("off")
+plt.tight_layout(); plt.show()'''),
+    md("""
+From the command line the same fit is `fitting fit view0.json view1.json view2.json --target t0.exr --target
+t1.exr --target t2.exr --params floor.rho -o fit.json`: `RESULT.json`'s `recovered["floor.rho"]` names the EXR
+written beside it (`fit.floor.rho.exr`, H x W x 3, rows from the top) and `fit.floor.rho.unseen.png` the mask."""),
+]
+
 
 NOTEBOOKS = {
     "01_shading.ipynb": SHADING,
@@ -672,6 +776,7 @@ NOTEBOOKS = {
     "03_fitting.ipynb": FITTING,
     "04_speed_accuracy.ipynb": BENCH,
     "05_meshes.ipynb": MESHES,
+    "06_textures.ipynb": TEXTURES,
 }
 
 
