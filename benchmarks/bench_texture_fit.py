@@ -2,7 +2,8 @@
 floor, two 128x96 views at spp 4 (stratified), one point light, recovered from a constant 0.5
 start. Prints the time to a texel RMSE of 2e-2, 1e-2 and 5e-3 (seconds since the fit's start,
 compiles included; L-BFGS runs as one optimistix program, so it reports only its end), for each
-solver, and for Mitsuba 3 on the same problem in the same run: the same scenes through
+solver, cold (the first fit in the process) and warm (the same fit again: nothing compiled), and
+for Mitsuba 3 on the same problem in the same run: the same scenes through
 ``jaxrt_tools.mitsuba`` (the texture a ``bitmap``), ``prb`` (max_depth 2: direct light, as
 ours), ``llvm_ad_rgb``, ``mi.ad.Adam`` on the texture's data clipped to [0, 1], spp 4 with a new
 seed every iteration (its gradients are Monte Carlo estimates), both views per iteration, fitted
@@ -94,24 +95,25 @@ def main() -> None:
     print("| solver | steps | time (s) | RMSE 2e-2 at (s) | 1e-2 at (s) | 5e-3 at (s) | final RMSE |")
     print("|---|---|---|---|---|---|---|")
     for solver in args.solvers.split(","):
-        trace = []  # (elapsed, texel RMSE) after every step
+        for run in ("cold", "warm"):  # warm: the same fit again in this process, which compiles nothing
+            trace = []  # (elapsed, texel RMSE) after every step
 
-        def callback(it):
-            trace.append((it.elapsed, float(np.sqrt(np.mean((it.values["floor.rho"] - truth) ** 2)))))
+            def callback(it):
+                trace.append((it.elapsed, float(np.sqrt(np.mean((it.values["floor.rho"] - truth) ** 2)))))
 
-        t0 = time.perf_counter()
-        res = fitting.fit(scenes, targets, ["floor.rho"], solver=solver, max_steps=300 if solver == "lbfgs" else 30,
-                          callback=callback)
-        wall = time.perf_counter() - t0
-        reach = lambda level: next((f"{t:.1f}" for t, e in trace if e < level), "n/a")
-        print(f"| {solver} | {res.steps} | {wall:.1f} | {reach(2e-2)} | {reach(1e-2)} | {reach(5e-3)} | "
-              f"{trace[-1][1]:.2e} |")
+            t0 = time.perf_counter()
+            res = fitting.fit(scenes, targets, ["floor.rho"], solver=solver,
+                              max_steps=300 if solver == "lbfgs" else 30, callback=callback)
+            wall = time.perf_counter() - t0
+            reach = lambda level: next((f"{t:.1f}" for t, e in trace if e < level), "n/a")
+            print(f"| {solver} ({run}) | {res.steps} | {wall:.1f} | {reach(2e-2)} | {reach(1e-2)} | {reach(5e-3)} | "
+                  f"{trace[-1][1]:.2e} |", flush=True)
     for lr in [float(x) for x in args.mitsuba_lrs.split(",") if x]:
         trace = mitsuba_fit(views(), targets, truth, lr, args.mitsuba_iters)
         reach = lambda level: next((f"{t:.1f}" for t, e in trace if e < level), "n/a")
         best = min(e for _, e in trace)
         print(f"| Mitsuba 3 prb, Adam lr {lr} | {len(trace)} | {trace[-1][0]:.1f} | {reach(2e-2)} | {reach(1e-2)} | "
-              f"{reach(5e-3)} | {trace[-1][1]:.2e} (best {best:.2e}) |")
+              f"{reach(5e-3)} | {trace[-1][1]:.2e} (best {best:.2e}) |", flush=True)
 
 
 if __name__ == "__main__":
