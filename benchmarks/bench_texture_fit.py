@@ -44,7 +44,7 @@ def mitsuba_fit(docs, targets, truth, lr, iters, spp=4):
     from jaxrt_tools import mitsuba as jm
 
     mi = jm._mitsuba("llvm_ad_rgb")
-    scenes, keys = [], []
+    scenes = []
     for d in docs:
         m = jm.to_mitsuba(d, integrator="path", max_depth=1)
         m["integrator"] = {"type": "prb", "max_depth": 2}
