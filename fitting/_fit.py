@@ -689,7 +689,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     ``vjp``) or ``"lbfgs"`` (optimistix); texels in ``[0, 1]``; ``prior`` ``"tv=w"`` or
     ``"smooth=w"`` adds a total-variation or smoothness term of weight ``w``; texels no view sees
     stay at their start (``result.unseen``: a mask per texture). ``result.recovered[path]`` is the
-    texture, an array (H, W, 3).
+    texture, an array (H, W, 3), and ``result.stderr[path]`` its standard errors per texel (an
+    array of that shape, NaN where undetermined; LM, up to 4096 free unknowns; else ``None``
+    with a warning).
 
     ``result.timing`` says where the time went: set-up, the first call of each program
     (compile, or load from the persistent cache), per-step render and solver time.
@@ -732,7 +734,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
         try:
             return _texels.fit_textures(scenes, tgts, sqrtws, plist, comps, solver=solver, init=init, bounds=bounds,
                                         max_steps=int(max_steps), rtol=rtol, atol=atol, render_kw=render_kw, prior=prior,
-                                        callback=callback, t0=t0, warnings=warnings)
+                                        callback=callback, t0=t0, warnings=warnings, noise_sigma=noise_sigma)
         except ValueError as e:
             if isinstance(e, FitError):
                 raise

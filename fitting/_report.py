@@ -220,6 +220,9 @@ def table(result, truth: Optional[dict] = None) -> str:
             return "n/a"
         if isinstance(v, list):
             return "[" + ", ".join(fmt(a) for a in v) + "]"
+        if isinstance(v, np.ndarray) and v.ndim == 3:  # a texture's standard errors
+            ok = v[np.isfinite(v)]
+            return f"median {np.median(ok):.3g}, max {ok.max():.3g}" if ok.size else "n/a"
         return f"{v:.6g}"
 
     def fmt_value(v):
@@ -243,7 +246,9 @@ def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
     A fitted texture is written beside RESULT.json as ``<stem>.<path>.exr`` (H x W x 3, rows from
     the top), its texels no view sees as ``<stem>.<path>.unseen.png`` (white: unseen); in the
     JSON, ``recovered[path]`` is that EXR's file name relative to RESULT.json, ``initial[path]``
-    the start's mean colour, and ``textures[path]`` says the shape, the files and the unseen count."""
+    the start's mean colour, and ``textures[path]`` says the shape, the files and the unseen count.
+    Per-texel standard errors, where the fit computed them, go to ``<stem>.<path>.stderr.exr``
+    (NaN where a texel is undetermined) and ``stderr[path]`` names that file."""
     import jaxrt
 
     files = outputs(path, len(result.residual_images))
@@ -267,6 +272,13 @@ def write_outputs(path: str, result, extra: Optional[dict] = None) -> list[str]:
         data["initial"] = {**data["initial"], key: np.asarray(result.initial[key]).reshape(-1, 3).mean(0).tolist()}
         textures[key] = {"shape": list(value.shape), "file": rel(exr), "unseen_mask": rel(mask),
                          "unseen_texels": int(unseen.sum())}
+        err = result.stderr.get(key)
+        if isinstance(err, np.ndarray):  # per texel, NaN where undetermined (unseen, at a bound)
+            sef = f"{stem}.{key}.stderr.exr"
+            jaxrt.save_image(sef, err)
+            written.append(sef)
+            data["stderr"] = {**data["stderr"], key: rel(sef)}
+            textures[key]["stderr"] = rel(sef)
     if textures:
         data["textures"] = textures
     if result.residual_images:

@@ -5,7 +5,7 @@ them), so nothing here forms a Jacobian.
   ``(J_F^T J_F + mu D) delta = -g_F`` by conjugate gradients (lineax ``CG``, preconditioned with
   ``D^-1``) on products with ``J`` (``jax.linearize``, forward mode) and ``J^T`` (its transpose),
   over the free unknowns ``F`` (seen, and not held at a bound by the gradient). ``D`` is
-  ``diag(J^T J)`` by probing (:func:`_probes`: nine products for any texture size), floored at
+  ``diag(J^T J)`` by probing (:func:`_probes`: 9 to 25 products for any texture size), floored at
   ``DIAG_FLOOR`` of its largest entry: Marquardt's scale-free damping, and a Jacobi
   preconditioner that lets CG converge for texels seen weakly (in shadow, at grazing angles, in
   a mirror) as fast as for the others. The step is clipped into the box and kept where it lowers
@@ -23,6 +23,10 @@ and is reported. ``prior``: ``"smooth"`` adds ``sqrt(w) (t_a - t_b)`` for every 
 neighbouring texels, ``"tv"`` adds ``sqrt(w) ((t_a - t_b)^2 + eps^2)^(1/4)`` (a smoothed total
 variation, ``eps = 1e-3``), so the loss gains ``0.5 w sum (t_a - t_b)^2`` or about
 ``0.5 w sum |t_a - t_b|``.
+
+Standard errors (LM only, up to ``STDERR_MAX_UNKNOWNS`` free unknowns): ``sigma
+sqrt(diag((J_F^T J_F)^-1))`` with ``J^T J`` rebuilt from the last step's probe products
+(:func:`_stderr`); per texel an array like the texture, NaN where a texel is unseen or at a bound.
 
 An LM fit that runs longer than ``PROGRESS_AFTER_S`` shows a tqdm bar (steps, loss) on stderr.
 """
@@ -53,6 +57,7 @@ TV_EPS = 1e-3
 CG_STEPS = 200  # conjugate-gradient iterations per LM step at most
 CG_RTOL = 1e-6
 DIAG_FLOOR = 1e-8  # of the largest diagonal entry of J^T J: the smallest damping and preconditioner entry
+STDERR_MAX_UNKNOWNS = 4096  # free unknowns up to which texture fits report standard errors
 PROGRESS_AFTER_S = 5.0  # an LM fit shows a progress bar once it has run this long
 
 
@@ -167,22 +172,39 @@ def _prior_residuals(spec, x, tv, sqrt_w):
     return jnp.concatenate(out) if out else jnp.zeros((0,), x.dtype)
 
 
+def _colours(n: int) -> np.ndarray:
+    """Colours of ``n`` cells on a cycle (a texture's rows or columns wrap) such that two cells of
+    one colour are at least 3 apart: ``i % 3``, and the ``n % 3`` cells past the last whole
+    period (all of them when ``n < 3``) each a colour of its own (3, 4)."""
+    i = np.arange(n)
+    base = 3 * (n // 3)
+    return np.where(i < base, i % 3, 3 + i - base)
+
+
+def _texel_colours(h: int, w: int) -> np.ndarray:
+    """The probe index (0, 1, ...) of each texel of an ``h x w`` texture: 9 classes when both are
+    multiples of 3, at most 25; any two texels of a class are at least 3 apart, wrapping."""
+    pair = _colours(h)[:, None] * 5 + _colours(w)[None, :]
+    return np.unique(pair, return_inverse=True)[1].reshape(h, w)
+
+
 def _probes(spec) -> np.ndarray:
-    """Probe vectors (P, n) whose products with ``J^T J`` give its diagonal: texels coloured by
-    ``(row % 3, column % 3)`` (all channels of a colour in one probe: the channels of a texel
-    share no residual), so that two texels of one probe are at least 3 apart and share no pixel
-    where a pixel's footprint spans at most two texels (a bilinear lookup reads a 2x2 block; a
-    wider footprint, a mirror or a scalar's coupling only adds to the estimate, which serves as
-    damping and preconditioner); one probe per scalar unknown."""
+    """Probe vectors (P, n) whose products with ``J^T J`` give its diagonal: the texels of a
+    texture in classes by position (:func:`_texel_colours`; all channels of a texel in one
+    probe: they share no residual), so that two texels of one probe are at least 3 apart and
+    share no pixel where a pixel's footprint spans at most two texels (a bilinear lookup reads a
+    2x2 block; a wider footprint, a mirror or another texture on the same pixel only adds to the
+    estimate, which serves as damping and preconditioner); one probe per scalar unknown."""
     tex, names, n_texels = spec
     n = n_texels + len(names)
-    out = np.zeros(((9 if tex else 0) + len(names), n))
-    for path, (h, w, c), o in tex:
-        colour = (np.arange(h)[:, None] % 3) * 3 + np.arange(w)[None, :] % 3
+    colours = [_texel_colours(h, w) for _, (h, w, _), _ in tex]
+    n_tex = max((int(c.max()) + 1 for c in colours), default=0)
+    out = np.zeros((n_tex + len(names), n))
+    for (path, (h, w, c), o), colour in zip(tex, colours):
         flat = np.repeat(colour[:, :, None], c, axis=2).ravel()
         out[flat, o + np.arange(h * w * c)] = 1.0
     for k in range(len(names)):
-        out[(9 if tex else 0) + k, n_texels + k] = 1.0
+        out[n_tex + k, n_texels + k] = 1.0
     return out
 
 
@@ -198,6 +220,60 @@ def _batchable(scenes, opts) -> bool:
     first, struct = scenes[0], jax.tree.structure(scenes[0])
     return all(jax.tree.structure(s) == struct and all(
         np.shape(a) == np.shape(b) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(s))) for s in scenes[1:])
+
+
+def _stderr(spec, free, prods, loss, n_used, noise_sigma, warnings) -> Optional[np.ndarray]:
+    """Standard errors of the unknowns ``sigma sqrt(diag((J_F^T J_F)^-1))`` over the free ones
+    ``F`` (seen, strictly inside their bounds; the others get NaN), with ``J^T J`` rebuilt from
+    the probe products of the last step (``prods``: ``J^T J z_k`` for the probes of
+    :func:`_probes`): a texel's entries with the texels of its 3 x 3 neighbourhood (same channel,
+    wrapping at the borders) are read from its colour's product, exact wherever a pixel's
+    footprint spans at most two texels and no mirror or scalar couples texels farther apart; a
+    scalar's column is exact. ``sigma`` is ``noise_sigma``, else estimated as
+    ``sqrt(2 loss / (n - |F|))`` (the prior's residuals counted in the loss). ``None`` (with a
+    warning) past ``STDERR_MAX_UNKNOWNS`` free unknowns."""
+    tex, names, n_texels = spec
+    n, k = n_texels + len(names), int(free.sum())
+    if k > STDERR_MAX_UNKNOWNS:
+        warnings.append(f"standard errors are not computed for more than {STDERR_MAX_UNKNOWNS} free unknowns "
+                        f"({k} here): (J^T J)^-1 would be too large to form")
+        return None
+    idx = np.flatnonzero(free)
+    pos = np.full(n, -1)
+    pos[idx] = np.arange(k)
+    pairs = []  # (row, column, value) of J^T J among the free unknowns
+    for _, (h, w, c), o in tex:
+        i, j, ch = (a.ravel() for a in np.meshgrid(np.arange(h), np.arange(w), np.arange(c), indexing="ij"))
+        col, colour = o + (i * w + j) * c + ch, _texel_colours(h, w)[i, j]  # the texel whose column is read
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                row = o + (((i + di) % h) * w + (j + dj) % w) * c + ch
+                keep = free[row] & free[col]
+                pairs.append(np.stack([pos[row[keep]], pos[col[keep]], prods[colour[keep], row[keep]]]))
+    a_mat = np.zeros((k, k))
+    if pairs:
+        r, cl, v = np.concatenate(pairs, axis=1)
+        _, first = np.unique(np.stack([r, cl]), axis=1, return_index=True)  # small textures: a wrapped neighbour repeats
+        a_mat[r[first].astype(int), cl[first].astype(int)] = v[first]
+    a_mat = 0.5 * (a_mat + a_mat.T)
+    n_tex = len(prods) - len(names)  # the scalars' probes come last
+    for q in range(len(names)):  # a scalar's probe is one-hot: its column (and row) exactly
+        if free[n_texels + q]:
+            p = pos[n_texels + q]
+            a_mat[:, p] = a_mat[p, :] = prods[n_tex + q][idx]
+    dof = n_used - k
+    if noise_sigma is not None:
+        sigma2 = float(noise_sigma) ** 2
+    elif dof > 0:
+        sigma2 = 2.0 * float(loss) / dof
+    else:
+        warnings.append("standard errors are not computed: no more residuals than free unknowns")
+        return None
+    out = np.full(n, np.nan)
+    if k:
+        cov = np.linalg.pinv(a_mat, hermitian=True)
+        out[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0) * sigma2)
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -272,13 +348,15 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
         pre = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1.0 / ((1.0 + mu) * d)), lx.positive_semidefinite_tag)
         sol = lx.linear_solve(op, -mask(g), lx.CG(rtol=CG_RTOL, atol=0.0, max_steps=CG_STEPS), throw=False,
                               options={"preconditioner": pre})
-        return 0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), seen, jnp.clip(x + mask(sol.value), lo, hi)
+        return (0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), seen, jnp.clip(x + mask(sol.value), lo, hi),
+                out[3:])
 
     return loss, seen, step
 
 
 def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bounds, max_steps: int, rtol: float,
-                 atol: float, render_kw: dict, prior, callback, t0: float, warnings: list):
+                 atol: float, render_kw: dict, prior, callback, t0: float, warnings: list,
+                 noise_sigma: Optional[float] = None):
     """The fit of :func:`fitting.fit` when a path names a texture (see the module docstring)."""
     from ._fit import FitResult, Iteration
 
@@ -322,8 +400,8 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
 
     t_solve = time.perf_counter()
     if solver == "lm":
-        x, result, unseen = _solve_lm(lambda x, mu: step_p(x, mu, args), x0, max_steps, rtol, atol, record, timing,
-                                      check)
+        x, result, unseen, prods, loss = _solve_lm(lambda x, mu: step_p(x, mu, args), x0, max_steps, rtol, atol,
+                                                   record, timing, check)
     else:
         tc = time.perf_counter()
         seen = np.asarray(seen_p(x0, args))
@@ -337,7 +415,15 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
     if n_unseen:
         warnings.append(f"{n_unseen} of {layout.n_texels} texel channels are seen by no view; they are left at "
                         "their start (see the unseen masks)")
-    warnings.append("standard errors are not computed for fits with textures")
+    n_used = int(sum(np.count_nonzero(np.asarray(w)) for w in sqrtws))
+    stderr = {p: None for p in layout.by_path(x)}
+    if solver != "lm":
+        warnings.append("standard errors of texture fits are computed by the lm solver only")
+    else:
+        free = ~np.concatenate([unseen.ravel(), np.zeros(len(comps), bool)]) & (x > layout.lo) & (x < layout.hi)
+        est = _stderr(layout.spec, free, prods, loss, n_used, noise_sigma, warnings)
+        if est is not None:  # textures: arrays (NaN where undetermined); scalars: numbers or None
+            stderr = layout.by_path(est)
     success = result.startswith("successful")
     if not success and result != "interrupted":
         warnings.append(f"the solver stopped without converging ({result.split(':')[0]}) after "
@@ -348,10 +434,9 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
     rec, ini = layout.by_path(x), layout.by_path(layout.x0)
     vals = layout.values(jnp.asarray(x, dtype))
     images = [np.asarray(w * (jaxrt.render(s, vals, **dict(kw)) - t)) for s, t, w in zip(scenes, tgts, sqrtws)]
-    n_used = int(sum(np.count_nonzero(np.asarray(w)) for w in sqrtws))
     timing["total_s"] = time.perf_counter() - t0
     return FitResult(
-        recovered=rec, initial=ini, stderr={p: None for p in rec}, loss_history=hist["loss"],
+        recovered=rec, initial=ini, stderr=stderr, loss_history=hist["loss"],
         grad_norm_history=hist["grad"], step_size_history=hist["step"], elapsed_history=hist["elapsed"],
         steps=len(hist["loss"]) - 1, wall_time_s=time.perf_counter() - t0, solver=solver, result=result,
         success=success, warnings=warnings, cond=None, cond_scaled=None, covariance=None,
@@ -365,10 +450,11 @@ def _solve_lm(step, x0, max_steps, rtol, atol, record, timing, check):
     accepted, so an accepted step costs one call; a rejected one a second call from the kept
     point. Stops (Cauchy, as optimistix) when an accepted step lowers the loss by at most
     ``atol + rtol * loss`` or moves no unknown by more than ``atol + rtol * max |x|``. Returns the
-    solution, the result and the unseen texels (at the start)."""
+    solution, the result, the unseen texels (at the start), and the probe products ``J^T J Z`` and
+    the loss at the solution."""
     mu = 1e-4
     tc = time.perf_counter()
-    loss, gnorm, seen, cand = step(x0, mu)
+    loss, gnorm, seen, cand, prods = step(x0, mu)
     timing["compile"]["lm step (first call)"] = time.perf_counter() - tc
     unseen = check(seen)
     x, loss = x0, float(loss)
@@ -380,13 +466,13 @@ def _solve_lm(step, x0, max_steps, rtol, atol, record, timing, check):
     try:
         for _ in range(max_steps):
             nxt = max(mu / 4.0, 1e-9)
-            new, g_new, _, cand_next = step(cand, nxt)
+            new, g_new, _, cand_next, prods_new = step(cand, nxt)
             new = float(new)
             moved = float(jnp.max(jnp.abs(cand - x)))
             if np.isfinite(new) and new <= loss:
                 done = (loss - new <= atol + rtol * loss or new == 0.0
                         or moved <= atol + rtol * float(jnp.max(jnp.abs(cand))))
-                x, loss, mu, cand = cand, new, nxt, cand_next
+                x, loss, mu, cand, prods = cand, new, nxt, cand_next, prods_new
                 record(x, loss, float(g_new), moved)
                 if done:
                     result = "successful"
@@ -403,7 +489,7 @@ def _solve_lm(step, x0, max_steps, rtol, atol, record, timing, check):
         result = "interrupted"
     finally:
         bar.close()
-    return x, result, unseen
+    return x, result, unseen, np.asarray(prods), loss
 
 
 def _solve_lbfgs(loss_fn, x0, lo, hi, fixed, max_steps, rtol, record, timing):

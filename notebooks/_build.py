@@ -685,9 +685,11 @@ import skimage.data, skimage.transform
 from IPython.display import Markdown, display
 import fitting'''),
     code('''
-TW = W // 4; TH = TW * 3 // 4  # texels: 16x12 in CI, 40x30 at the interactive size (about 2 pixels a texel)
-# the photograph (cropped to 4:3) as the floor's albedo: its sRGB values read as linear albedo, kept off 0 and 1
-photo = skimage.data.astronaut()[20:404]
+# texels: 15x12 in CI, 39x30 at the interactive size (about 2 pixels a texel); multiples of 3 make the
+# fit's probes of diag(JᵀJ) fewest (9)
+TW, TH = 3 * (W // 12), 3 * (W // 16)
+# the photograph (cropped to 5:4) as the floor's albedo: its sRGB values read as linear albedo, kept off 0 and 1
+photo = skimage.data.astronaut()[:410]
 truth = np.clip(skimage.transform.resize(photo, (TH, TW), anti_aliasing=True), 0.02, 0.98)
 
 def view(eye):
@@ -747,7 +749,10 @@ shadow, at grazing angles, in the mirror) converge as fast as the others.
 
 From noisy targets, each texel is estimated from the few pixels that see it. A total-variation prior
 (`prior=("tv", w)`, on the command line `--prior tv=W`) adds residuals on the differences of neighbouring texels;
-its kind and weight are values in the compiled programs, so these fits compile nothing new."""),
+its kind and weight are values in the compiled programs, so these fits compile nothing new. Every LM fit of a
+texture also reports standard errors per texel (`result.stderr["floor.rho"]`, from `diag((JᵀJ)⁻¹)` and the noise
+level estimated from the residuals, or `noise_sigma=` if known): they show where the images determine the texture
+least."""),
     code('''
 rng = np.random.default_rng(0)
 sigma = 0.05 * np.mean(targets)  # 5% of the mean radiance, per pixel and channel
@@ -758,10 +763,15 @@ for prior in (None, ("tv", 1e-3)):
     e = np.sqrt(np.mean((r.recovered["floor.rho"] - truth)[seen] ** 2))
     rows.append((prior, r, e))
     print(f"prior {prior}: {r.steps} steps, {r.wall_time_s:.1f} s, texel RMSE {e:.3e}")
-fig, ax = plt.subplots(1, 3, figsize=(10, 2.8))
+err = rows[0][1].stderr["floor.rho"]  # per texel (noise estimated from the residuals), NaN where unseen
+actual = np.abs(rows[0][1].recovered["floor.rho"] - truth)
+print(f"no prior: median standard error {np.nanmedian(err):.3f}, median actual error {np.median(actual[seen]):.3f}")
+fig, ax = plt.subplots(1, 4, figsize=(13, 2.8))
 for a, im, t in zip(ax, (truth, rows[0][1].recovered["floor.rho"], rows[1][1].recovered["floor.rho"]),
                     ("true", f"5% noise, no prior (RMSE {rows[0][2]:.3f})", f"tv 1e-3 (RMSE {rows[1][2]:.3f})")):
     a.imshow(np.clip(im, 0, 1), interpolation="nearest"); a.set_title(t, fontsize=9); a.axis("off")
+ax[3].imshow(np.nan_to_num(err).max(axis=2), cmap="magma", interpolation="nearest")  # unseen: 0
+ax[3].set_title("standard error (max over RGB), no prior", fontsize=9); ax[3].axis("off")
 plt.tight_layout(); plt.show()'''),
     md("""
 From the command line the same fit is `fitting fit view0.json view1.json view2.json --target t0.exr --target

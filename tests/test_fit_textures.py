@@ -51,6 +51,42 @@ def test_lm_recovers_every_texel_and_a_colour_beside_it(views):
     assert np.allclose(res.initial["floor.rho"], 0.5)
 
 
+def test_standard_errors_per_texel_match_the_exact_inverse(views, tmp_path):
+    """``sigma sqrt(diag((J^T J)^-1))`` from the probe products of the last LM step equals the
+    exact one (``J`` by ``jax.jacfwd``) where every pixel's footprint spans at most two texels,
+    as here (a 4-row texture: its wrapped rows get probes of their own); texels at a bound get
+    NaN; RESULT.json names an EXR of them. With a known noise level, ``sigma`` is it."""
+    import jax
+    import jax.numpy as jnp
+
+    scenes, targets = views
+    res = fitting.fit(scenes, targets, ["floor.rho", "ball.rho"], max_steps=20, noise_sigma=0.01)
+    x = np.concatenate([res.recovered["floor.rho"].ravel(), res.recovered["ball.rho"]])
+
+    def residuals(x):
+        vals = {"floor.rho": x[:72].reshape(4, 6, 3), "ball.rho": x[72:]}
+        return jnp.concatenate([jaxrt.render(s, vals).ravel() for s in scenes])
+
+    j = np.asarray(jax.jacfwd(residuals)(jnp.asarray(x)))
+    exact = 0.01 * np.sqrt(np.diag(np.linalg.inv(j.T @ j)))
+    np.testing.assert_allclose(res.stderr["floor.rho"], exact[:72].reshape(4, 6, 3), rtol=1e-6)
+    np.testing.assert_allclose(res.stderr["ball.rho"], exact[72:], rtol=1e-6)
+    assert not any("standard errors" in w for w in res.warnings), res.warnings
+    # a texel held at a bound has none
+    at_bound = fitting.fit(scenes, targets, ["floor.rho"], max_steps=20, bounds={"floor.rho": (0.0, 0.3)})
+    held = at_bound.recovered["floor.rho"] >= 0.3
+    assert held.any() and (~held).any()
+    assert np.isnan(at_bound.stderr["floor.rho"][held]).all() and np.isfinite(at_bound.stderr["floor.rho"][~held]).all()
+    out = tmp_path / "fit.json"
+    from fitting._report import write_outputs
+
+    write_outputs(str(out), res)
+    doc = json.loads(out.read_text())
+    assert doc["stderr"]["floor.rho"] == "fit.floor.rho.stderr.exr" == doc["textures"]["floor.rho"]["stderr"]
+    np.testing.assert_allclose(jaxrt.load_image(tmp_path / "fit.floor.rho.stderr.exr"), res.stderr["floor.rho"],
+                               rtol=1e-6)
+
+
 def test_lbfgs_fits_textures_too(views):
     scenes, targets = views
     res = fitting.fit(scenes, targets, ["floor.rho", "ball.rho"], solver="lbfgs", max_steps=300)
