@@ -23,7 +23,7 @@ def test_sharded_tiled_and_batched_equal_single_device():
                           capture_output=True, text=True, timeout=900)
     print(proc.stdout)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert proc.stdout.count("ok ") == 12 and "FAIL" not in proc.stdout
+    assert proc.stdout.count("ok ") == 14 and "FAIL" not in proc.stdout
 
 
 def test_tiles_in_process(default_scene_path):

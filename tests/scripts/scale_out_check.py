@@ -62,6 +62,20 @@ check("batched params", jaxrt.render_batch(scene, {"glass.eta": etas}, spp=1),
 mv = lambda e, **kw: jnp.sum(jaxrt.render_batch(views, {"glass.eta": e}, spp=1, **kw) ** 2)
 check("multi-view grad, views sharded", jax.grad(lambda e: mv(e, mesh=mesh))(1.5), jax.grad(mv)(1.5), 1e-9)
 
+# a textured scene (issue 25): the texture's lookups and its gradient split over the devices too
+tex_doc = {"camera": {"eye": [0, 2, 2.5], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 50, "width": 20, "height": 15},
+           "render": {"spp": 1, "max_depth": 2}, "ambient": 0.3,
+           "materials": {"wood": {"rho": {"texture": {"width": 5, "height": 4, "value": 0.5}}}, "mirror": {"rho_r": 0.8}},
+           "shapes": [{"type": "quad", "corner": [-1.5, 0, 1], "edge1": [3, 0, 0], "edge2": [0, 0, -2], "material": "wood"},
+                      {"type": "sphere", "center": [0.4, 0.4, 0], "radius": 0.4, "material": "mirror"}],
+           "lights": [{"type": "point", "position": [0, 3, 1], "power": 60}]}
+tex_scene = jaxrt.scene_from_dict(tex_doc)
+texels = jnp.asarray(np.random.default_rng(0).uniform(0.1, 0.9, (4, 5, 3)))
+check("sharded textured render", jaxrt.render(tex_scene, {"wood.rho": texels}, mesh=mesh),
+      jaxrt.render(tex_scene, {"wood.rho": texels}))
+tex_loss = lambda t, **kw: jnp.sum(jaxrt.render(tex_scene, {"wood.rho": t}, **kw) ** 2)
+check("sharded texel gradient", jax.grad(lambda t: tex_loss(t, mesh=mesh))(texels), jax.grad(tex_loss)(texels), 1e-9)
+
 # compiled once: rendering again (other parameter values, another seed) reuses the sharded and
 # batched programs instead of tracing and compiling them anew (regression: each call compiled)
 from jaxrt import _render  # noqa: E402
