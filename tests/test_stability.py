@@ -517,7 +517,12 @@ class Grid:
         return val, g, jax.vmap(jax.jacfwd(self.loss))(self.points)
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
+# the float32 grid is its own compiled program (about a minute on 2 cores): in the slow set, with
+# the float32-against-float64 check that shares it (whose float64 half the README's command compiled)
+GRID_DTYPES = ["float64", pytest.param("float32", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("dtype", GRID_DTYPES)
 @pytest.mark.parametrize("camera,light", VARIANTS, ids=[f"{c}-{l}" for c, l in VARIANTS])
 def test_render_grid_values_and_gradients_are_finite(camera, light, dtype):
     with precision(dtype) as dt:
@@ -550,6 +555,7 @@ def test_render_grid_matches_finite_differences(camera, light):
     assert not bad, f"(grid point, parameter) disagreeing with central differences: {bad[:10]}"
 
 
+@pytest.mark.slow  # shares the float32 grid's program (see GRID_DTYPES)
 @pytest.mark.parametrize("camera,light", [("outside", "mid"), ("inside", "mid"), ("outside", "far")])
 def test_render_grid_float32_gradients_match_float64(camera, light):
     """The float32 default path computes the same gradients, to float32 accuracy. (Not the
