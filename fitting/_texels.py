@@ -305,17 +305,20 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
         n_prior = sum((h * (w - 1) + (h - 1) * w) * c for _, (h, w, c), _ in spec[0])
         return jnp.arange(r.shape[0]) < r.shape[0] - n_prior
 
-    def signs(r):
-        return jnp.where(jax.random.bernoulli(jax.random.key(1), 0.5, r.shape), 1.0, -1.0).astype(r.dtype)
+    def seen_cotangents(r):
+        """The cotangents of the seen test: ones and random signs on the views' residuals, zero on
+        the prior's (``|J_data^T 1| + |J_data^T s| > 0`` where some residual of a view depends on
+        an unknown)."""
+        m = on_data(r)
+        s = jnp.where(jax.random.bernoulli(jax.random.key(1), 0.5, r.shape), 1.0, -1.0).astype(r.dtype)
+        return jnp.stack([jnp.where(m, 1.0, 0.0).astype(r.dtype), jnp.where(m, s, 0.0)])
 
     @jax.jit
     def seen(x, a):
-        """Which unknowns some residual of the data depends on: ``|J_data^T 1| + |J_data^T s| > 0``
-        (``s`` random signs; the prior's residuals left out)."""
+        """Which unknowns some residual of the data depends on (:func:`seen_cotangents`)."""
         r, jvp = jax.linearize(lambda x: residuals(x, a), x)
         vjp = jax.linear_transpose(jvp, x)
-        m = on_data(r)
-        ones, s = jax.vmap(lambda v: vjp(v)[0])(jnp.stack([jnp.where(m, 1.0, 0.0).astype(r.dtype), jnp.where(m, signs(r), 0.0)]))
+        ones, s = jax.vmap(lambda v: vjp(v)[0])(seen_cotangents(r))
         return (jnp.abs(ones) + jnp.abs(s)) > 0
 
     @jax.jit
@@ -329,13 +332,11 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
         # every product with J^T but those of the CG loop in one batched transpose (one copy of
         # the transposed render to compile): the gradient, the seen test (as in ``seen``) and
         # the probes of diag(J^T J) (_probes: one per colour class)
-        m = on_data(r)
-        cots = jnp.concatenate([jnp.stack([r, jnp.where(m, 1.0, 0.0).astype(r.dtype), jnp.where(m, signs(r), 0.0)]),
-                                jax.vmap(jvp)(probes)])
+        cots = jnp.concatenate([r[None], seen_cotangents(r), jax.vmap(jvp)(probes)])
         out = jax.vmap(jt)(cots)
-        g, seen = out[0], (jnp.abs(out[1]) + jnp.abs(out[2])) > 0
+        g, is_seen = out[0], (jnp.abs(out[1]) + jnp.abs(out[2])) > 0
         # free: seen, and not held at a bound by the gradient
-        free = seen & ~((x <= lo) & (g > 0)) & ~((x >= hi) & (g < 0))
+        free = is_seen & ~((x <= lo) & (g > 0)) & ~((x >= hi) & (g < 0))
         mask = lambda v: jnp.where(free, v, 0.0)
         # the diagonal, floored so that a barely seen unknown is damped and preconditioned
         # like a weakly seen one
@@ -348,7 +349,7 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
         pre = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1.0 / ((1.0 + mu) * d)), lx.positive_semidefinite_tag)
         sol = lx.linear_solve(op, -mask(g), lx.CG(rtol=CG_RTOL, atol=0.0, max_steps=CG_STEPS), throw=False,
                               options={"preconditioner": pre})
-        return (0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), seen, jnp.clip(x + mask(sol.value), lo, hi),
+        return (0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), is_seen, jnp.clip(x + mask(sol.value), lo, hi),
                 out[3:])
 
     return loss, seen, step

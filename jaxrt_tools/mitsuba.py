@@ -281,7 +281,8 @@ def _sampler(doc, spp, seed):
 # Mitsuba's texture coordinates -> ours, per shape kind (``to_uv`` of the ``bitmap``). Mitsuba
 # reads a bitmap with v = 0 at its first (top) row; ours counts rows from the bottom (v = 0 at
 # the bottom row). The rectangle's and the PLY's (u, v) are ours, so v is mirrored; the sphere's
-# local frame (:func:`_sphere_frame`) makes Mitsuba's u ours and its v = 1 - ours, so nothing is.
+# local frame (its ``to_world`` in :func:`_shapes`) makes Mitsuba's u ours and its v = 1 - ours,
+# so nothing is.
 _TO_UV = {"quad": ((1, 0, 0), (0, -1, 1)), "mesh": ((1, 0, 0), (0, -1, 1)), "sphere": ((1, 0, 0), (0, 1, 0))}
 
 
@@ -316,10 +317,13 @@ def _bsdf(name, m, kind="sphere", base_dir=".", mi=None):
     _check_keys(m, _KEYS["material"], where)
     tex = {k: _texture(m[k], f"{where}.{k}", base_dir, kind, mi)
            for k in ("rho", "rho_r", "rho_t") if isinstance(m.get(k), dict)}
-    col = lambda k: [1.0, 1.0, 1.0] if k in tex else _rgb(m.get(k, 0), f"{where}.{k}")  # non-zero for the checks
-    rho, rho_s = col("rho"), _rgb(m.get("rho_s", 0), f"{where}.rho_s")
-    rho_r, rho_t = col("rho_r"), col("rho_t")
-    _spectrum = lambda c, k=None: tex[k] if k in tex else {"type": "rgb", "value": list(c)}  # noqa: E731
+    # a textured field counts as non-zero in the checks below, and goes in its slot as the bitmap
+    colour = {k: [1.0, 1.0, 1.0] if k in tex else _rgb(m.get(k, 0), f"{where}.{k}") for k in ("rho", "rho_r", "rho_t")}
+    rho, rho_r, rho_t = colour["rho"], colour["rho_r"], colour["rho_t"]
+    rho_s = _rgb(m.get("rho_s", 0), f"{where}.rho_s")
+
+    def slot(k):
+        return tex[k] if k in tex else _spectrum(colour[k])
     eta = float(m.get("eta", 1.0))
     fresnel = m.get("fresnel", "exact" if "eta" in m else "none")
     if any(rho_s):
@@ -331,7 +335,7 @@ def _bsdf(name, m, kind="sphere", base_dir=".", mi=None):
     if not eta > 0:
         raise ValueError(f"{where}.eta: must be > 0")
     if not (any(rho_r) or any(rho_t)):
-        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _spectrum(rho, "rho")}}
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": slot("rho")}}
     if any(rho):
         raise ValueError(f"{where}.rho: Mitsuba cannot mix diffuse with rho_r/rho_t "
                          "the way ours adds them")
@@ -340,10 +344,10 @@ def _bsdf(name, m, kind="sphere", base_dir=".", mi=None):
             raise ValueError(f"{where}.rho_t: refraction without Fresnel weights has no "
                              "Mitsuba equivalent")
         return {"type": "twosided", "bsdf": {"type": "conductor", "material": "none",
-                                             "specular_reflectance": _spectrum(rho_r, "rho_r")}}
+                                             "specular_reflectance": slot("rho_r")}}
     return {"type": "dielectric", "int_ior": eta, "ext_ior": 1.0,
-            "specular_reflectance": _spectrum(rho_r, "rho_r"),
-            "specular_transmittance": _spectrum(rho_t, "rho_t")}
+            "specular_reflectance": slot("rho_r"),
+            "specular_transmittance": slot("rho_t")}
 
 
 # ----------------------------------------------------------------------------- meshes
