@@ -267,7 +267,10 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tu
             D = jnp.zeros((r.size, 0), r.dtype)
         return r, jac, D, dropped
 
-    return program, sizes
+    # kept on disk between processes (traced once per structure, ever) once the cache is on
+    stored = jaxrt.Stored(program, "view", repr((str(key.key[0]), key.key[1], layout, render_kw, edges)),
+                          packages=("fitting",))
+    return stored, sizes
 
 
 # ----------------------------------------------------------------------------- the problem

@@ -352,7 +352,10 @@ def _programs(keys: tuple, spec: tuple, kw: tuple):
         return (0.5 * jnp.sum(r * r), jnp.linalg.norm(mask(g)), is_seen, jnp.clip(x + mask(sol.value), lo, hi),
                 out[3:])
 
-    return loss, seen, step
+    # kept on disk between processes once the cache is on (a warm fit traces none of them)
+    key = repr(([(str(k.key[0]), k.key[1]) for k in keys], spec, kw))
+    return tuple(jaxrt.Stored(f, name, key, packages=("fitting",))
+                 for f, name in ((loss, "texels-loss"), (seen, "texels-seen"), (step, "texels-step")))
 
 
 def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bounds, max_steps: int, rtol: float,

@@ -11,6 +11,7 @@ _compat.apply()  # before JAX starts its backend: known miscompiles of the suppo
 from ._cache import CompileCounter as CompileCounter
 from ._cache import cache_dir as cache_dir
 from ._cache import enable_cache as enable_cache
+from ._cache import Stored as Stored
 from ._errors import SceneError as SceneError
 from ._paths import PathError as PathError
 from ._paths import parse_path as parse_path
@@ -27,4 +28,4 @@ from .io import load_image as load_image
 from .io import save_image as save_image
 
 __all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image",
-           "enable_cache", "cache_dir", "CompileCounter", "parse_path", "PathError", "COLOR_FIELDS", "plain"]
+           "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain"]

@@ -10,6 +10,14 @@ whose table reports compile times) and the notebooks turn the cache on by defaul
 turns it off. The library leaves the user's JAX configuration alone unless asked:
 :func:`enable_cache` turns it on from Python.
 
+XLA's output is not all a warm run would redo: tracing and lowering a fit's view program takes
+5-6 s of Python. :class:`Stored` keeps a program's lowered form too (``jax.export``, public API)
+in the cache folder's ``exported/``, keyed by the program's name and arguments' shapes, the
+caller's structural key (a scene's structure and arrays, the render settings), the source of
+``jaxrt`` (and of the caller's package), the JAX version and the configuration that changes a
+trace; a warm run loads it instead of tracing, and XLA's persistent cache then has its compile.
+A program that cannot be exported (a host callback: Embree) runs as it is.
+
 Where it lives: ``$JAXRT_CACHE_DIR``, else ``${XDG_CACHE_HOME:-~/.cache}/jaxrt``. Delete the
 folder to clear it (entries are keyed by the program, JAX/jaxlib version and XLA flags, so a
 stale entry is never used, only left behind).
@@ -18,13 +26,21 @@ stale entry is never used, only left behind).
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
+import logging
 import os
+import tempfile
 import threading
-from typing import Optional
+from typing import Any, Callable, Optional
 
 import jax
+import numpy as np
 
-__all__ = ["cache_dir", "enable_cache", "CompileCounter"]
+__all__ = ["cache_dir", "enable_cache", "CompileCounter", "Stored"]
+
+_log = logging.getLogger("jaxrt.cache")
+_exported_dir: Optional[str] = None  # where Stored keeps lowered programs (set by enable_cache)
 
 
 def cache_dir() -> str:
@@ -47,6 +63,7 @@ def enable_cache(path: Optional[str] = None) -> Optional[str]:
     whether the cache is used; a later call resets that decision (public
     ``jax.experimental.compilation_cache`` API).
     """
+    global _exported_dir
     if os.environ.get("JAXRT_NO_CACHE", "") not in ("", "0"):
         return None
     current = jax.config.jax_compilation_cache_dir
@@ -62,11 +79,105 @@ def enable_cache(path: Optional[str] = None) -> Optional[str]:
         from jax.experimental.compilation_cache import compilation_cache as cc
 
         cc.reset_cache()  # JAX reads the folder again at the next compile
+    _exported_dir = os.path.join(folder, "exported")
     return folder
 
 
+@functools.lru_cache(maxsize=None)
+def source_hash(*packages: str) -> str:
+    """A digest of the ``.py`` files of the named (imported) packages, so that a stored program
+    of an older source is never loaded."""
+    import sys
+
+    h = hashlib.sha256()
+    for name in packages:
+        root = os.path.dirname(os.path.abspath(sys.modules[name].__file__))
+        for folder, dirs, files in sorted(os.walk(root)):
+            dirs.sort()
+            for f in sorted(files):
+                if f.endswith(".py"):
+                    h.update(os.path.relpath(os.path.join(folder, f), root).encode())
+                    with open(os.path.join(folder, f), "rb") as fh:
+                        h.update(fh.read())
+    return h.hexdigest()
+
+
+def _environment() -> str:
+    """What, besides the source and the arguments, changes a trace."""
+    import jaxlib
+
+    flags = sorted((k, v) for k, v in os.environ.items()
+                   if k.startswith("JAXRT_") and k not in ("JAXRT_CACHE_DIR", "JAXRT_NO_CACHE"))
+    return repr((jax.__version__, jaxlib.__version__, bool(jax.config.jax_enable_x64),
+                 str(jax.config.jax_default_matmul_precision), jax.default_backend(), flags))
+
+
+class Stored:
+    """A ``jax.jit`` function whose lowered program is kept on disk between processes
+    (``jax.export``), once :func:`enable_cache` is on; without it, the function itself.
+
+    ``key`` must name everything the trace depends on besides the arguments' shapes and dtypes
+    and the source of ``packages`` (always ``jaxrt``): the values closed over, the static
+    settings. Every call goes through the exported program (the same XLA program cold and warm,
+    so the persistent cache serves it); a program that cannot be exported is called as it is.
+    Arguments are arrays (a pytree of them).
+    """
+
+    def __init__(self, jitted: Callable, name: str, key: str, packages: tuple[str, ...] = ()):
+        self.jitted, self.name = jitted, name
+        self.key = key
+        self.packages = ("jaxrt",) + tuple(p for p in packages if p != "jaxrt")
+        self._calls: dict[Any, Callable] = {}
+
+    def __call__(self, *args):
+        folder = _exported_dir
+        if folder is None or os.environ.get("JAXRT_NO_CACHE", "") not in ("", "0"):
+            return self.jitted(*args)
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        specs = [jax.ShapeDtypeStruct(np.shape(a), jax.dtypes.canonicalize_dtype(
+            a.dtype if hasattr(a, "dtype") else np.result_type(a))) for a in leaves]
+        sig = (folder, str(treedef), tuple((s.shape, str(s.dtype)) for s in specs))
+        fn = self._calls.get(sig)
+        if fn is None:
+            fn = self._calls[sig] = self._program(folder, sig, jax.tree_util.tree_unflatten(treedef, specs))
+        return fn(*args)
+
+    def _program(self, folder: str, sig, specs) -> Callable:
+        digest = hashlib.sha256(repr((self.name, self.key, sig[1:], source_hash(*self.packages),
+                                      _environment())).encode()).hexdigest()
+        path = os.path.join(folder, f"{self.name}-{digest[:40]}.jaxexport")
+        exported = None
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as f:
+                    exported = jax.export.deserialize(bytearray(f.read()))
+            except Exception as e:  # a truncated or foreign file: export again
+                _log.debug("jaxrt: cannot load %s (%s); exporting again", path, e)
+                exported = None
+            else:
+                jax.monitoring.record_event(CompileCounter._LOADED)
+        if exported is None:
+            try:
+                exported = jax.export.export(self.jitted)(*specs)
+                data = exported.serialize()
+            except Exception as e:  # host callbacks and the like: no export, the program as it is
+                _log.debug("jaxrt: %s is not exported (%s)", self.name, e)
+                return self.jitted
+            try:
+                os.makedirs(folder, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".jaxexport")
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                os.replace(tmp, path)  # whole or not at all
+                jax.monitoring.record_event(CompileCounter._EXPORTED)
+            except OSError as e:
+                _log.debug("jaxrt: cannot write %s (%s)", path, e)
+        return jax.jit(exported.call)
+
+
 class CompileCounter:
-    """Counts XLA compiles, persistent-cache hits and misses, and the time spent tracing,
+    """Counts XLA compiles, persistent-cache hits and misses, :class:`Stored` programs loaded
+    from disk or exported to it, and the time spent tracing,
     lowering and compiling while it is active (``with CompileCounter() as c: ...``), from JAX's
     public ``jax.monitoring`` events. ``c.programs`` lists ``(name, seconds)`` per XLA compile.
 
@@ -77,6 +188,8 @@ class CompileCounter:
     _LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
     _COMPILE = "/jax/core/compile/backend_compile_duration"
     _HIT = "/jax/compilation_cache/cache_hits"
+    _LOADED = "/jaxrt/stored/loaded"  # a Stored program read from disk (no trace, no lowering)
+    _EXPORTED = "/jaxrt/stored/exported"  # a Stored program traced, lowered and written
     _MISS = "/jax/compilation_cache/cache_misses"
     _active: list["CompileCounter"] = []
     _installed = False
@@ -85,6 +198,7 @@ class CompileCounter:
     def __init__(self):
         self.trace_s = self.lower_s = self.compile_s = 0.0
         self.hits = self.misses = 0
+        self.loaded = self.exported = 0
         self.programs: list[tuple[str, float]] = []
         self._thread = threading.get_ident()
 
@@ -120,6 +234,10 @@ class CompileCounter:
                 c.hits += 1
             elif event == cls._MISS:
                 c.misses += 1
+            elif event == cls._LOADED:
+                c.loaded += 1
+            elif event == cls._EXPORTED:
+                c.exported += 1
 
     @property
     def seconds(self) -> float:
@@ -128,7 +246,8 @@ class CompileCounter:
 
     def as_dict(self) -> dict:
         return {"trace_s": self.trace_s, "lower_s": self.lower_s, "compile_s": self.compile_s,
-                "xla_compiles": self.compiled, "cache_hits": self.hits, "cache_writes": self.misses}
+                "xla_compiles": self.compiled, "cache_hits": self.hits, "cache_writes": self.misses,
+                "programs_loaded": self.loaded, "programs_exported": self.exported}
 
     @property
     def compiled(self) -> int:

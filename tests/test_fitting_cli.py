@@ -243,13 +243,22 @@ def test_a_second_fit_in_a_fresh_process_compiles_nothing(files, tmp_path):
     first, rec1 = once("first")
     assert first["process"]["xla_compiles"] > 0 and first["process"]["cache_writes"] > 0
     assert first["cache_dir"] == str(cache) and os.listdir(cache)
+    # the view program, traced and lowered once, is kept on disk (jax.export)
+    assert first["process"]["programs_exported"] >= 1 and first["process"]["programs_loaded"] == 0
+    assert any(f.endswith(".jaxexport") for f in os.listdir(cache / "exported"))
     second, rec2 = once("second")
     assert second["process"]["xla_compiles"] == 0, second
-    assert second["process"]["cache_hits"] >= first["process"]["cache_writes"] > 0
+    # (fewer hits than the first run's writes: the small programs that tracing runs eagerly are
+    # not run again)
+    assert second["process"]["cache_hits"] > 0
+    # ... and loaded, not traced again
+    assert second["process"]["programs_exported"] == 0, second
+    assert second["process"]["programs_loaded"] == first["process"]["programs_exported"]
     assert rec2 == rec1
     entries = sorted(os.listdir(cache))
     third, _ = once("third", JAXRT_NO_CACHE="1", JAX_COMPILATION_CACHE_DIR="")
     assert third["process"]["xla_compiles"] > 0 and third["process"]["cache_hits"] == 0
+    assert third["process"]["programs_loaded"] == third["process"]["programs_exported"] == 0
     assert sorted(os.listdir(cache)) == entries
     for t in (first, second):
         assert t["steps"] > 0 and t["render_s"] > 0 and t["solver_s"] > 0 and t["load_s"] >= 0
