@@ -7,9 +7,11 @@ the pixel derivative ``D`` of the refracting ``eta`` paths (:func:`view_program`
 It is the expensive program (the whole renderer and its JVP); it is cached by the scene's
 content, so fits with other start values, other solvers or other parameters of the same scene
 reuse it, and JAX's persistent cache (:func:`jaxrt.enable_cache`) keeps it between processes.
-``x`` is padded with inert slots: to a multiple of 4, or to the size of an already compiled
-program when that costs at most twice the tangents (a compile takes seconds, a spare tangent
-milliseconds).
+``x`` is padded with inert slots (free: a slot is a scalar) to a multiple of 4, or to the size
+of an already compiled program of at most twice the slots. The tangents are not free (each is
+about as costly as the render itself: at 160x120, spp 4, the glass checker's view program takes
+0.2 s with one tangent and 0.49 s with four), so their count is the parameter count rounded up
+to a power of two (:func:`tangent_count`): exactly one for a one-parameter fit.
 
 The solvers never call the renderer from inside their programs: :class:`Problem` evaluates
 ``(r, J)`` at the point the solver asks for, and the solver's step sees the first-order model
@@ -207,6 +209,14 @@ def padded(k: int, compiled=()) -> int:
     return min(fits) if fits else 4 * max(1, math.ceil(k / 4))
 
 
+def tangent_count(g: int, compiled=()) -> int:
+    """The tangents of a program for ``g`` tangent groups: ``g`` rounded up to a power of two, or a
+    compiled count in ``[g, 2g)`` (a spare tangent costs about a render per call, a compile 15-20 s
+    once and then nothing: the persistent cache keeps it)."""
+    fits = [c for c in compiled if g <= c < 2 * g]
+    return min(fits) if fits else 1 << (max(g, 1) - 1).bit_length()
+
+
 @functools.lru_cache(maxsize=32)
 def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tuple = ()):
     """``(x, idx, base, target, sqrtw, G, pixel, steps) -> (r, T, D, dropped)`` for one view, jit-compiled
@@ -328,7 +338,7 @@ class Problem:
             edges = tuple(layout.offsets[layout.names.index(p)] for p in self.edge_paths)
             program, sizes = view_program(_SceneKey(scene), layout, kw, edges)
             size = padded(self.k, {a for a, _ in sizes})
-            gsize = padded(g, {b for a, b in sizes if a == size})
+            gsize = tangent_count(g, {b for a, b in sizes if a == size})
             idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
             G = np.zeros((gsize, size))
             G[self.group, np.arange(self.k)] = 1.0
