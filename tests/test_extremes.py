@@ -3,6 +3,7 @@ memory available stops at once with one line, before anything is allocated; leve
 no ray is left alive. (Extreme parameter values, p and eta up to 1e30 included, are
 ``tests/test_stability.py``'s grid.)"""
 
+import dataclasses
 import json
 import os
 
@@ -129,36 +130,97 @@ def parameter_sets(draw, paths_and_shapes, dtype):
     return out
 
 
+# The scene hypothesis draws: every kind of surface (a plane, two spheres, a quad and a
+# triangle), both kinds of light, a glass sphere, mirrors; every value in it is drawn: the
+# materials' and lights' parameters, and the geometry itself (positions, sizes, the camera),
+# scaled as a whole by 1e-6 to 1e6.
+WHOLE = {
+    "camera": {"eye": [0, 1, 4], "look_at": [0, 0.5, 0], "up": [0, 1, 0], "fov": 40, "width": 8, "height": 6},
+    "render": {"spp": 1, "max_depth": 2},
+    "materials": {"floor": {"rho": 0.5, "rho_r": 0.2}, "plastic": {"rho": 0.5, "rho_s": 0.5, "p": 40},
+                  "glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}, "tile": {"rho": 0.3, "rho_r": 0.5, "rho_t": 0.5}},
+    "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+               {"type": "sphere", "center": [-0.6, 0.5, 0], "radius": 0.5, "material": "plastic"},
+               {"type": "sphere", "center": [0.6, 0.5, 0], "radius": 0.5, "material": "glass"},
+               {"type": "quad", "corner": [-1, 0.2, -1], "edge1": [2, 0, 0], "edge2": [0, 1, 0], "material": "tile"},
+               {"type": "triangle", "vertices": [[0, 0.1, 1], [1, 0.1, 1], [0, 1, 1]], "material": "glass"}],
+    "lights": [{"type": "point", "position": [2, 4, 3], "power": 300},
+               {"type": "directional", "direction": [-1, 2, 1], "irradiance": 1}],
+}
+
 _PROGRAMS = {}
 
 
 def _program(dtype):
-    """The bundled scene, small, with every parameter traced: its image, the gradient of a
-    weighted sum of it (reverse mode) and its derivative along a tangent (forward mode), in one
-    compiled program per precision, for any values."""
+    """:data:`WHOLE` with every parameter traced and its geometry, camera, lights and ray offset
+    arguments too: its image, the gradient of a weighted sum of it (reverse mode) and its
+    derivative along a tangent (forward mode), in one compiled program per precision, for any
+    scene of that structure."""
     if dtype not in _PROGRAMS:
-        with open(os.path.join(os.path.dirname(jaxrt.__file__), "scenes", "default.json")) as f:
-            doc = json.load(f)
-        doc["camera"].update(width=8, height=6)
-        doc["render"].update(spp=1, max_depth=2)
-        sc = jaxrt.scene_from_dict(doc)
-        keys = sorted(jaxrt.parameters(sc))
+        base = jaxrt.scene_from_dict(WHOLE)
+        keys = sorted(jaxrt.parameters(base))
         w = np.random.default_rng(0).uniform(0.5, 1.5, (6, 8, 3))
 
-        def f(p):
+        def f(g, p):
+            sc = dataclasses.replace(base, camera=g[0], geometry=g[1], lights=g[2], epsilon=g[3])
             image = jaxrt.render(sc, p)
             return jnp.sum(jnp.asarray(w, image.dtype) * image), image
 
         @jax.jit
-        def program(p):
-            (_, image), g = jax.value_and_grad(f, has_aux=True)(p)
+        def program(g, p):
+            (_, image), grad = jax.value_and_grad(f, argnums=1, has_aux=True)(g, p)
             t = {k: jnp.ones_like(v) for k, v in p.items()}
-            _, (_, d_image) = jax.jvp(f, (p,), (t,))
-            return image, g, d_image
+            _, (_, d_image) = jax.jvp(lambda p: f(g, p), (p,), (t,))
+            return image, grad, d_image
 
-        shapes = [(k, np.shape(jaxrt.parameters(sc)[k])) for k in keys]
+        shapes = [(k, np.shape(jaxrt.parameters(base)[k])) for k in keys]
         _PROGRAMS[dtype] = program, shapes
     return _PROGRAMS[dtype]
+
+
+def _geometry(sc):
+    """The traced arguments of :func:`_program` from a scene of :data:`WHOLE`'s structure."""
+    return (sc.camera, sc.geometry, sc.lights, sc.epsilon)
+
+
+SCALE = _log_uniform(1e-6, 1e6, (1.0,))
+COORD = st.floats(-2.0, 2.0)
+
+
+@st.composite
+def whole_scenes(draw):
+    """A document of :data:`WHOLE`'s structure: the camera, every shape and light placed anew,
+    sizes over three decades, fields of view from 1 to 179 degrees, all of it scaled by 1e-6 to
+    1e6 (point lights' powers by the scale squared: the same image)."""
+    s = draw(SCALE)
+    v3 = lambda lo=-2.0, hi=2.0: [draw(st.floats(lo, hi)) for _ in range(3)]
+    doc = json.loads(json.dumps(WHOLE))
+    cam = doc["camera"]
+    cam["eye"] = [draw(COORD), draw(st.floats(0.2, 3.0)), draw(st.floats(2.0, 6.0))]
+    cam["look_at"] = v3(-1.0, 1.0)
+    cam["fov"] = draw(st.one_of(st.sampled_from([1.0, 40.0, 179.0]), st.floats(1.0, 179.0)))
+    plane, ball, glass, quad, tri = doc["shapes"]
+    plane["point"] = [0.0, draw(st.floats(-1.0, 0.5)), 0.0]
+    plane["normal"] = [draw(st.floats(-1.0, 1.0)), 1.0, draw(st.floats(-1.0, 1.0))]
+    for sphere in (ball, glass):
+        sphere["center"] = v3()
+        sphere["radius"] = draw(_log_uniform(1e-3, 2.0))
+    quad["corner"] = v3()
+    quad["edge1"] = [draw(st.floats(0.01, 2.0)), 0.0, draw(st.floats(-1.0, 1.0))]
+    quad["edge2"] = [0.0, draw(st.floats(0.01, 2.0)), draw(st.floats(-1.0, 1.0))]
+    a = v3()
+    tri["vertices"] = [a, [a[0] + draw(st.floats(0.01, 2.0)), a[1], a[2]], [a[0], a[1] + draw(st.floats(0.01, 2.0)), a[2]]]
+    doc["lights"][0]["position"] = [draw(COORD), draw(st.floats(0.5, 4.0)), draw(COORD)]
+    doc["lights"][1]["direction"] = [draw(COORD), draw(st.floats(0.1, 2.0)), draw(COORD)]
+    scaled = lambda v: [s * x for x in v]
+    cam["eye"], cam["look_at"] = scaled(cam["eye"]), scaled(cam["look_at"])
+    plane["point"] = scaled(plane["point"])
+    for sphere in (ball, glass):
+        sphere["center"], sphere["radius"] = scaled(sphere["center"]), s * sphere["radius"]
+    quad["corner"], quad["edge1"], quad["edge2"] = scaled(quad["corner"]), scaled(quad["edge1"]), scaled(quad["edge2"])
+    tri["vertices"] = [scaled(v) for v in tri["vertices"]]
+    doc["lights"][0]["position"] = scaled(doc["lights"][0]["position"])
+    return doc, s
 
 
 def _glass_under_the_brightest_light(shapes, light):
@@ -170,29 +232,74 @@ def _glass_under_the_brightest_light(shapes, light):
     values.update({"glass.eta": np.asarray(56234.13251903), "glass.rho_t": np.asarray([0.0, 0.0, 1.0]),
                    "floor.rho": np.asarray([0.0, 0.0, 1.0]), "lights[0].power": np.full(3, 1e-30),
                    "lights[1].irradiance": np.asarray([1e-30, 1e-30, light])})
-    return values
+    return (json.loads(json.dumps(WHOLE)), 1.0), values
 
 
 # float32 (the default, where overflow comes first) in the main set; float64 in the slow set
 @pytest.mark.parametrize("dtype", [pytest.param("float64", marks=pytest.mark.slow), "float32"])
 def test_every_allowed_value_renders_and_differentiates_to_finite_numbers(dtype):
-    """Hypothesis draws every parameter of the bundled scene (colours in [0, 1] with their ends;
-    eta, p, light powers and the ambient term over all their decades, their ends included) and
-    renders and differentiates the scene in both modes: no traceback, no non-finite value, and
-    each case within a time budget (hypothesis's ``deadline``: the program is compiled first)."""
+    """Hypothesis draws whole scenes (:func:`whole_scenes`: the camera, every surface and light
+    placed and sized anew, the scene scaled by 1e-6 to 1e6) and every parameter in them (colours
+    in [0, 1] with their ends; eta, p, light powers and the ambient term over all their decades,
+    their ends included), and renders and differentiates each in both modes: no traceback, no
+    non-finite value, and each case within a time budget (hypothesis's ``deadline``: the
+    program is compiled first). A drawn document the format does not allow is a
+    :class:`jaxrt.SceneError` (one line), never a traceback; its case is not rendered."""
     with precision(dtype) as dt:
         program, shapes = _program(dtype)
-        jax.block_until_ready(program({k: jnp.zeros(s, dt) + 0.5 for k, s in shapes}))  # compile first
+        base = jaxrt.scene_from_dict(WHOLE)
+        jax.block_until_ready(program(_geometry(base), {k: jnp.zeros(s, dt) + 0.5 for k, s in shapes}))  # compile first
+        rejected = []
 
         @settings(max_examples=30, deadline=10_000, derandomize=True,
                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-        @given(parameter_sets(shapes, dtype))
-        @example(_glass_under_the_brightest_light(shapes, LIGHT_MAX[dtype]))
-        def check(values):
-            image, g, d_image = program({k: jnp.asarray(v, dt) for k, v in values.items()})
-            assert np.all(np.isfinite(np.asarray(image))), ("image", values)
-            assert np.all(np.isfinite(np.asarray(d_image))), ("forward-mode derivative", values)
+        @given(whole_scenes(), parameter_sets(shapes, dtype))
+        @example(*_glass_under_the_brightest_light(shapes, LIGHT_MAX[dtype]))
+        def check(drawn, values):
+            doc, s = drawn
+            try:
+                sc = jaxrt.scene_from_dict(doc)
+            except jaxrt.SceneError as e:
+                assert "\n" not in str(e)
+                rejected.append(str(e))
+                return
+            values = dict(values)
+            values["lights[0].power"] = np.asarray(values["lights[0].power"]) * s * s
+            image, g, d_image = program(_geometry(sc), {k: jnp.asarray(v, dt) for k, v in values.items()})
+            case = (doc, values)
+            assert np.all(np.isfinite(np.asarray(image))), ("image", case)
+            assert np.all(np.isfinite(np.asarray(d_image))), ("forward-mode derivative", case)
             bad = [k for k, v in g.items() if not np.all(np.isfinite(np.asarray(v)))]
-            assert not bad, ("gradient", bad, values)
+            assert not bad, ("gradient", bad, case)
 
         check()
+        assert len(rejected) <= 3, rejected  # the draws are meant to be valid scenes
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 26): float32 overflow of a tangent along a ray that leaves a "
+                                       "huge-eta quad nearly parallel to the floor and meets it ~1e17 away")
+def test_float32_derivative_along_a_ray_grazing_the_floor_far_away():
+    """Found by the whole-scene property in a longer run (300 examples): a quad of ``eta`` 1e20
+    bends the camera's rays onto its normal, parallel to the floor to 1e-18; the floor, met about
+    1e17 away at a cosine of 1e-18, refracts them (``floor.eta`` 1 with a tangent), and the
+    tangents of the next level overflow float32 (1e18 x 1e17), to NaN where a zero weight
+    multiplies them. float64 is finite. Kept as a strict xfail until the far hits are bounded."""
+    with precision("float32") as dt:
+        program, shapes = _program("float32")
+        doc = json.loads(json.dumps(WHOLE))
+        doc["camera"].update(eye=[0.0, 1.0, 2.0], look_at=[0, 0, 0], fov=40.0)
+        plane, ball, glass, quad, tri = doc["shapes"]
+        ball.update(center=[0, 0, 0], radius=1e-3)
+        glass.update(center=[0, 0, 0], radius=1e-3)
+        quad.update(corner=[0, 0, 0], edge1=[1, 0, 0], edge2=[0, 1, 0])
+        tri["vertices"] = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
+        doc["lights"][0]["position"] = [0, 1, 0]
+        doc["lights"][1]["direction"] = [0, 1, 0]
+        values = {k: np.zeros(s) for k, s in shapes}
+        values.update({k: np.ones(()) for k, s in shapes if k.endswith(".eta")})
+        values.update({"tile.eta": np.asarray(1e20), "lights[0].power": np.full(3, 1e-30),
+                       "lights[1].irradiance": np.full(3, 1e-30)})
+        image, g, d_image = program(_geometry(jaxrt.scene_from_dict(doc)),
+                                    {k: jnp.asarray(v, dt) for k, v in values.items()})
+        assert np.all(np.isfinite(np.asarray(image)))
+        assert np.all(np.isfinite(np.asarray(d_image)))
