@@ -5,7 +5,6 @@ no ray is left alive. (Extreme parameter values, p and eta up to 1e30 included, 
 
 import dataclasses
 import json
-import os
 
 import hypothesis.strategies as st
 import jax
