@@ -39,7 +39,7 @@ three modes are the same exact computation.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -338,15 +338,6 @@ def _pick(plan: Plan, br: Branches, key, offset) -> Branches:
     return br
 
 
-def _next_level(plan: Plan, br: Branches, key, offset, capacity: int):
-    """The next level's rays from a whole level's candidate children (:func:`_pick`, then
-    :func:`_compact`: live rays first), and the path weight dropped. ``capacity``: the wavefront's
-    rays per level."""
-    n = br.o.shape[0]
-    cap = n if len(br.d) == 1 or plan.branching == "sample" else 2 * n if plan.branching == "tree" else capacity
-    return _compact(_pick(plan, br, key, offset), cap)
-
-
 # Rematerialization keeps the searches' results (hit kind, index, t; shadow-ray blocked flags:
 # a few bytes per ray) and recomputes only the differentiable rebuild and shading: the search,
 # most of a level's cost in a scene of many shapes, is not repeated in the backward pass.
@@ -416,6 +407,71 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     return radiance, jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """How one batch's levels run: decided once, here (:func:`schedule`), from the plan and the
+    batch's camera rays; :func:`trace` and its levels only read it."""
+
+    n0: int  # the batch's camera rays
+    capacity: int  # "wavefront": the most live rays a level keeps
+    chunk: Optional[int]  # slots per chunk of a compacted level (``_chunked``); None: whole levels
+    both: bool  # a ray can have two children (reflection and refraction, not sampled)
+    lazy: bool  # each chunk reads its own rays and places its children (``plan.lazy``)
+    # "one": the camera's level alone (max_depth 0, or nothing reflects or refracts);
+    # "unrolled": the exact tree, its batches doubling per level; "while": the levels in a
+    # ``lax.while_loop`` that ends when no ray is left alive (nothing differentiated);
+    # "scan": the levels in a ``lax.scan`` of max_depth steps (reverse mode needs its length)
+    levels: str
+
+    @property
+    def placed(self) -> int:
+        """Children per parent that can become rays."""
+        return 2 if self.both else 1
+
+    def cap_after(self, cap: int) -> int:
+        """Most live rays in the level after one of at most ``cap``."""
+        if not self.both:
+            return cap
+        return 2 * cap if self.levels == "unrolled" else self.capacity
+
+    def slots(self, cap: int) -> int:
+        """Slots of a level of at most ``cap`` live rays: whole chunks when it is run in chunks,
+        with room for one chunk's children beyond ``cap`` where the chunks place them (``_place``)."""
+        if self.chunk is None or cap <= self.chunk:
+            return cap
+        return -(-(cap + (self.placed * self.chunk if self.lazy else 0)) // self.chunk) * self.chunk
+
+    def chunked(self, n: int, first) -> bool:
+        """Whether a level of ``n`` slots runs in chunks (``_chunked``); the camera's own level
+        (``first`` True: its rays are all alive) runs whole."""
+        return not (first is True or self.chunk is None or n <= self.chunk)
+
+    def places(self, last: bool) -> bool:
+        """Whether a chunked level's chunks place their children in the next level as they go
+        (``_place``), rather than the whole level being compacted after it."""
+        return self.lazy and not last
+
+    def in_place(self, n: int, size: int) -> bool:
+        """Whether a placing level's children go to its own slots (``_in_place``): one child per
+        ray at most, so each chunk's children fit in the slots already read."""
+        return not self.both and size == n and size % self.chunk == 0
+
+
+def schedule(plan: Plan, n0: int) -> Schedule:
+    """The :class:`Schedule` of a batch of ``n0`` camera rays."""
+    # slots per wavefront level, from this batch's camera rays (a tile's or a shard's, not the image's)
+    capacity = max(1, int(np.ceil(plan.capacity * n0)))
+    chunk = plan.chunk or max(1024, -(-n0 // 16))
+    both = plan.mirror and plan.refract and plan.branching != "sample"
+    if plan.max_depth == 0 or not (plan.mirror or plan.refract):
+        levels = "one"
+    elif plan.branching == "tree" and both:
+        levels = "unrolled"
+    else:
+        levels = "while" if plan.forward_only else "scan"
+    return Schedule(n0, capacity, None if chunk < 0 else chunk, both, plan.lazy, levels)
+
+
 def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
     """Radiance of each camera sample (:class:`~jaxrt._math.V3` of ``(N0,)``) and the path weight
     dropped by capacity limits.
@@ -432,31 +488,14 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     (``plan.forward_only``), else a ``lax.scan`` over every level (reverse mode needs its length);
     the exact tree is unrolled, its batches doubling per level. Every level holds its live rays
     first and runs in chunks (``_chunked``), each placing its children in
-    the next level as it goes (``_place``): a level's cost follows the rays still alive.
+    the next level as it goes (``_place``): a level's cost follows the rays still alive. Which
+    of these a batch does is its :class:`Schedule`, decided in :func:`schedule`.
     """
     n0 = rays.alive.shape[0]
-    zero = jnp.zeros((n0,), rays.o.dtype)
-    radiance = V3(zero, zero, zero)
+    blank = jnp.zeros((n0,), rays.o.dtype)
+    radiance = V3(blank, blank, blank)
     dropped = jnp.zeros((), rays.o.dtype)
-    # slots per wavefront level, from this batch's camera rays (a tile's or a shard's, not the image's)
-    capacity = max(1, int(np.ceil(plan.capacity * n0)))
-    chunk = plan.chunk or max(1024, -(-n0 // 16))
-    if chunk < 0:
-        chunk = None
-    both = plan.mirror and plan.refract and plan.branching != "sample"
-    placed = 2 if both else 1  # children per parent that can become rays
-
-    def cap_after(cap):
-        """Most live rays in the level after one of at most ``cap``."""
-        return (2 * cap if plan.branching == "tree" else capacity) if both else cap
-
-    def slots(cap):
-        """Slots of a level of at most ``cap`` live rays: whole chunks when it is run in chunks,
-        with room for one chunk's children beyond ``cap`` where the chunks place them (``_place``)."""
-        if chunk is None or cap <= chunk:
-            return cap
-        return -(-(cap + (placed * chunk if plan.lazy else 0)) // chunk) * chunk
-
+    sched = schedule(plan, n0)  # every choice of how the levels run
     zero = tangent_zero(params)
 
     def level(rays, cap, radiance, depth, key, last, first=False, room=0):
@@ -469,19 +508,18 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, tmin(e), e,
                                                 plan.max_depth if last else 0, k)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
-        nxt = cap_after(cap)
-        size = max(slots(nxt), room)
+        n = rays.alive.shape[0]
+        nxt = sched.cap_after(cap)
+        size = max(sched.slots(nxt), room)
         pick = lambda br: _pick(plan, br, jax.random.fold_in(key, 1_000_003 + depth), offset)
-        if not (first is True or chunk is None or rays.alive.shape[0] <= chunk):
+        if sched.chunked(n, first):
             # the scan's carry, differentiable after its first live chunk anyway: instantiated,
             # the scan is linearized once
-            placed = plan.lazy and not last  # each chunk places its children (``_chunked``)
-            # one child per ray at most: each chunk's children fit in the slots already read
-            own = placed and not both and size == rays.alive.shape[0] and size % chunk == 0
-            sink = (_in_place(rays) if own else _sink(rays, size)) if placed else None
-            radiance, out = _chunked(run, rays, chunk, radiance.map(lambda r: r + zero),
+            placed = sched.places(last)
+            sink = (_in_place(rays) if sched.in_place(n, size) else _sink(rays, size)) if placed else None
+            radiance, out = _chunked(run, rays, sched.chunk, radiance.map(lambda r: r + zero),
                                      (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
-                                     sink, plan.lazy)
+                                     sink, sched.lazy)
             if placed:
                 return _filled(out, nxt), radiance, out.dropped
             children = out
@@ -494,30 +532,29 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
         rays, lost = _compact(pick(children), nxt, size)
         return rays, radiance, lost
 
-    branches = plan.mirror or plan.refract
-    if plan.max_depth == 0 or not branches:
+    if sched.levels == "one":
         return level(rays, n0, radiance, 0, key, True, first=True)[1], dropped
-    if plan.branching == "tree" and both:  # batches doubling per level: unrolled
+    if sched.levels == "unrolled":  # batches doubling per level
         rays, radiance, lost = level(rays, n0, radiance, 0, key, False, first=True)
-        cap, dropped = cap_after(n0), dropped + lost
+        cap, dropped = sched.cap_after(n0), dropped + lost
         for depth in range(1, plan.max_depth):
             rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
-            cap, dropped = cap_after(cap), dropped + lost
+            cap, dropped = sched.cap_after(cap), dropped + lost
         return level(rays, cap, radiance, plan.max_depth, key, True)[1], dropped
     # The camera's level runs in the loop with the levels after it (one copy of the level's
     # code to compile, not two: the compile time of the bundled scene's gradient 10.3 -> 7.2 s,
     # the same run time), its rays in the slots of a level. The last level, which makes no
     # children, runs after the loop (in the loop, the children it would make and drop cost
     # 20-30% of the run time and saved no compile time).
-    cap = cap_after(n0)
-    room = max(slots(cap), n0)  # a wavefront capacity below 1 keeps fewer rays than the camera's
+    cap = sched.cap_after(n0)
+    room = max(sched.slots(cap), n0)  # a wavefront capacity below 1 keeps fewer rays than the camera's
     rays = _pad(jax.tree.map(lambda a: jnp.broadcast_to(a, (n0,) + a.shape[1:]), rays), room)
 
     def next_level(depth, rays, radiance, dropped):
         rays, radiance, lost = level(rays, cap, radiance, depth, key, False, first=depth == 0, room=room)
         return rays, radiance, dropped + lost
 
-    if plan.forward_only:
+    if sched.levels == "while":
         # nothing differentiated: the levels stop when no ray is left alive (the live rays come
         # first, so ``alive[0]`` says whether there is one), and a max_depth far beyond the
         # scene's longest path costs nothing
