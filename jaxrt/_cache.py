@@ -140,7 +140,23 @@ class Stored:
         fn = self._calls.get(sig)
         if fn is None:
             fn = self._calls[sig] = self._program(folder, sig, jax.tree_util.tree_unflatten(treedef, specs))
-        return fn(*args)
+        # as the exported program's arguments, every call alike: a Python scalar, a weak-typed
+        # array, or an array placed on the device by an earlier call (committed) next to one that
+        # is not, makes ``jit(exported.call)`` compile again (a texture fit compiled its 11 s
+        # step program twice: its iterate came back committed)
+        device = self._device(leaves)
+        leaves = [jax.device_put(a if isinstance(a, jax.Array) and not a.weak_type else np.asarray(a, s.dtype), device)
+                  for a, s in zip(leaves, specs)]
+        return fn(*jax.tree_util.tree_unflatten(treedef, leaves))
+
+    @staticmethod
+    def _device(leaves):
+        """The device of the call: that of a committed argument, else the default one."""
+        for a in leaves:
+            if isinstance(a, jax.Array) and a.committed and len(a.devices()) == 1:
+                return next(iter(a.devices()))
+        default = jax.config.jax_default_device
+        return default if isinstance(default, jax.Device) else jax.devices()[0]
 
     def _program(self, folder: str, sig, specs) -> Callable:
         digest = hashlib.sha256(repr((self.name, self.key, sig[1:], source_hash(*self.packages),

@@ -98,3 +98,20 @@ def test_the_key_holds_the_source_and_the_configuration(folder, monkeypatch):
     with jaxrt.CompileCounter() as c:
         jaxrt.Stored(jax.jit(_f), "f", "k")(x, y)
     assert c.exported == 1 and len(list(folder.iterdir())) == 3
+
+
+def test_python_scalars_and_arrays_share_one_compiled_program(folder):
+    """A float, a NumPy scalar and a weak-typed JAX scalar in the same slot, and an argument
+    that an earlier call placed on the device (committed) or not, are one program: one
+    export, one XLA compile."""
+    f = jax.jit(lambda x, mu: x * mu)
+    stored = jaxrt.Stored(f, "scaled", "k")
+    x = np.arange(3.0)
+    with jaxrt.CompileCounter() as c:
+        outs = [stored(x, mu) for mu in (2.0, np.float64(3.0), jnp.asarray(4.0) * 1.0)]
+        again = stored(outs[0], 1.0)  # a result of the program itself: committed
+    np.testing.assert_array_equal(again, x * 2.0)
+    assert c.exported == 1
+    assert [n for n, _ in c.programs].count("jit(call)") == 1, c.programs
+    for out, mu in zip(outs, (2.0, 3.0, 4.0)):
+        np.testing.assert_array_equal(out, x * mu)
