@@ -30,7 +30,6 @@ import functools
 import hashlib
 import logging
 import os
-import tempfile
 import threading
 from typing import Any, Callable, Optional
 
@@ -180,11 +179,15 @@ class Stored:
                 _log.debug("jaxrt: %s is not exported (%s)", self.name, e)
                 return self.jitted
             try:
+                from .io import atomic_write
+
                 os.makedirs(folder, exist_ok=True)
-                fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".jaxexport")
-                with os.fdopen(fd, "wb") as f:
-                    f.write(data)
-                os.replace(tmp, path)  # whole or not at all
+
+                def write(tmp):
+                    with open(tmp, "wb") as f:
+                        f.write(data)
+
+                atomic_write(path, write)  # whole or not at all
                 jax.monitoring.record_event(CompileCounter._EXPORTED)
             except OSError as e:
                 _log.debug("jaxrt: cannot write %s (%s)", path, e)
