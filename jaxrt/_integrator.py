@@ -120,7 +120,7 @@ class Branches(NamedTuple):
 
 def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key):
     """Shade one level; return its contribution per ray and the candidate children."""
-    hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel)
+    hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel, scene.far)
     surf = surface(scene.geometry, hit, rays.o, rays.d, texcoords=bool(plan.textures))
     missed = hit.kind == MISS
     v = -rays.d

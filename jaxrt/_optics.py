@@ -19,7 +19,7 @@ def reflect(v, n):
 
 # The index ratio ``eta1/eta2`` the formulas see is clamped to ``[1/RATIO_LIMIT, RATIO_LIMIT]``:
 # the format allows eta up to 1e30, whose square overflows float32 (3.4e38), and
-# ``refract_cos2_sq`` squares the ratio. Clamping changes a result only where ``sin1`` lies
+# ``refract_cos2_sq`` squares the ratio. Clamping changes a direction only where ``sin1`` lies
 # below ``1/RATIO_LIMIT`` (1e-15, below float32's resolution of a unit direction): such a ray
 # is totally internally reflected from eta = 1e15 on whatever the index.
 RATIO_LIMIT = 1e15
@@ -82,10 +82,30 @@ def fresnel_exact(cos1, eta1, eta2):
     k = refract_cos2_sq(cos1, ratio)
     tir = k < 0
     cos2 = safe_sqrt(k)
-    r_par = safe_div(eta2 * cos1 - eta1 * cos2, eta2 * cos1 + eta1 * cos2, 1.0)
-    r_perp = safe_div(eta1 * cos1 - eta2 * cos2, eta1 * cos1 + eta2 * cos2, 1.0)
+    r_par, r_perp = _quotients(cos1, cos2, eta1, eta2, ratio)
     f = 0.5 * (r_par * r_par + r_perp * r_perp)
     return select(tir, 1.0, f)
+
+
+# Past this index the Fresnel quotients are taken in the (clamped) index ratio: with the indices
+# themselves, the squared denominators of their derivatives (~ eta^2) overflowed float32 from
+# eta ~1e19 on, and 0 * inf was NaN in a forward-mode derivative (tests/test_extremes.py).
+QUOTIENT_LIMIT = 1e4
+
+
+def _quotients(cos1, cos2, eta1, eta2, ratio):
+    """Fresnel's amplitude ratios ``(rho_par, rho_perp)``: with the indices up to
+    ``QUOTIENT_LIMIT`` (the rounding every test of the formula was measured with), in the clamped
+    ratio past it (the same quotients divided through by ``eta2``). Each form is fed only values
+    it can take (the other's inputs are replaced by 1), so no discarded derivative is inf."""
+    big = jnp.maximum(eta1, eta2) > QUOTIENT_LIMIT
+    e1, e2 = select(big, 1.0, eta1), select(big, 1.0, eta2)
+    q = _ratio(select(big, ratio, 1.0))
+    r_par = select(big, safe_div(cos1 - q * cos2, cos1 + q * cos2, 1.0),
+                   safe_div(e2 * cos1 - e1 * cos2, e2 * cos1 + e1 * cos2, 1.0))
+    r_perp = select(big, safe_div(q * cos1 - cos2, q * cos1 + cos2, 1.0),
+                    safe_div(e1 * cos1 - e2 * cos2, e1 * cos1 + e2 * cos2, 1.0))
+    return r_par, r_perp
 
 
 def fresnel_schlick(cos1, eta1, eta2):

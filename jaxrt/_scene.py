@@ -31,6 +31,24 @@ SAMPLERS = ("center", "grid", "stratified", "random")
 DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
 
 
+# Surfaces farther than ``FAR`` times the scene's size (:func:`far_limit`) from a ray's origin are not
+# seen by the rays a path follows (camera, mirror and refracted rays; shadow rays keep every
+# blocker): an infinite plane is cut within ~1e-8 rad of its horizon, below any pixel's footprint.
+# Beyond it float32 tangents overflow: a quad of eta 1e20 bent rays parallel to a floor to 1e-18,
+# the floor met them 1e17 away, and the next level's tangents (1e18 x 1e17) were inf, NaN where a
+# zero weight multiplied them (tests/test_extremes.py).
+FAR = 1e8
+
+
+def far_limit(points: np.ndarray) -> float:
+    """``FAR`` times the diagonal of the points' bounding box (the shapes' extents, the camera's
+    eye); inf (no limit) where the box is a point or the product overflows."""
+    half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
+    scale = float(np.max(np.abs(half)))
+    with np.errstate(over="ignore"):
+        return float(np.float64(2.0 * FAR) * scale * np.linalg.norm(half / scale)) if scale > 0 else math.inf
+
+
 @dataclass(frozen=True)
 class Settings:
     """The scene's ``render`` block, with defaults filled in."""
@@ -72,6 +90,9 @@ class Scene(eqx.Module):
     lights: Lights
     params: dict[str, np.ndarray]
     epsilon: np.ndarray  # the ray offset (a value, not structure: it does not change the program)
+    # the far limit of the rays a path follows: surfaces farther than this from a ray's origin
+    # are not seen (``FAR`` times the scene's size; a value, like ``epsilon``)
+    far: np.ndarray
     materials: tuple[str, ...] = eqx.field(static=True)
     fresnel: tuple[str, ...] = eqx.field(static=True)
     settings: Settings = eqx.field(static=True)
@@ -128,9 +149,10 @@ class _Loader:
                                                        {names[t.material] for t in textures})
         lights = self.lights(doc.get("lights", []), params)
         points.append(np.asarray(camera.eye)[None])
-        settings = self.settings(doc.get("render", {}), np.concatenate([np.reshape(p, (-1, 3)) for p in points]))
+        pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
+        settings = self.settings(doc.get("render", {}), pts)
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
-                     epsilon=np.asarray(settings.epsilon), materials=names, fresnel=fresnel, settings=settings, file=r.file,
+                     epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names, fresnel=fresnel, settings=settings, file=r.file,
                      textures=textures)
 
     def camera(self, c: Any) -> Camera:

@@ -318,6 +318,28 @@ def test_default_epsilon_is_1e4_times_the_bounding_box_diagonal():
     assert s.settings.epsilon == 0.125  # test_shadow_rays_ignore_hits_nearer_than_epsilon: the render uses it
 
 
+def test_rays_see_no_surface_beyond_the_far_limit():
+    """The rays a path follows see surfaces up to ``FAR`` (1e8) times the scene's size (the
+    diagonal of the box around its shapes and the eye) and none beyond: a floor met at half the
+    limit is shaded (ambient only: rho/pi k_a at any angle), one met at twice it is the
+    background; a box that is a point (the eye and infinite planes) has no limit."""
+    from jaxrt._scene import FAR
+
+    ball = {"type": "sphere", "center": [-2, 1, 0], "radius": 0.5, "material": "floor"}  # behind the eye
+    size = math.sqrt(2.5**2 + 1 + 1)  # the box (-2.5, 0.5, -0.5) .. (0, 1.5, 0.5): the ball and the eye at (0, 1, 0)
+
+    def grazing(t):  # the floor met at distance t by the one camera ray
+        a = math.asin(1.0 / t)
+        return doc([FLOOR, ball], {"floor": {"rho": RHO}}, eye=(0, 1, 0), look_at=(math.cos(a), 1 - math.sin(a), 0),
+                   up=(0, 1, 0), fov=1e-3, ambient=1.0, background=[0.1, 0.2, 0.3])
+
+    s = jaxrt.scene_from_dict(grazing(10.0))
+    assert float(s.far) == pytest.approx(FAR * size, rel=1e-12)
+    np.testing.assert_allclose(img(grazing(0.5 * FAR * size))[0, 0], np.array(RHO) / PI, rtol=1e-9)
+    np.testing.assert_array_equal(img(grazing(2.0 * FAR * size))[0, 0], [0.1, 0.2, 0.3])
+    assert float(jaxrt.scene_from_dict(doc([FLOOR], {"floor": {}})).far) == math.inf
+
+
 def test_shadow_rays_ignore_hits_nearer_than_epsilon():
     """A tiny blocker on the shadow ray at distance s from the shaded point shadows it only when s > epsilon."""
     eps = 1e-3

@@ -161,7 +161,7 @@ def _program(dtype):
         w = np.random.default_rng(0).uniform(0.5, 1.5, (6, 8, 3))
 
         def f(g, p):
-            sc = dataclasses.replace(base, camera=g[0], geometry=g[1], lights=g[2], epsilon=g[3])
+            sc = dataclasses.replace(base, camera=g[0], geometry=g[1], lights=g[2], epsilon=g[3], far=g[4])
             image = jaxrt.render(sc, p)
             return jnp.sum(jnp.asarray(w, image.dtype) * image), image
 
@@ -179,7 +179,7 @@ def _program(dtype):
 
 def _geometry(sc):
     """The traced arguments of :func:`_program` from a scene of :data:`WHOLE`'s structure."""
-    return (sc.camera, sc.geometry, sc.lights, sc.epsilon)
+    return (sc.camera, sc.geometry, sc.lights, sc.epsilon, sc.far)
 
 
 SCALE = _log_uniform(1e-6, 1e6, (1.0,))
@@ -275,14 +275,13 @@ def test_every_allowed_value_renders_and_differentiates_to_finite_numbers(dtype)
         assert len(rejected) <= 3, rejected  # the draws are meant to be valid scenes
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 26): float32 overflow of a tangent along a ray that leaves a "
-                                       "huge-eta quad nearly parallel to the floor and meets it ~1e17 away")
 def test_float32_derivative_along_a_ray_grazing_the_floor_far_away():
     """Found by the whole-scene property in a longer run (300 examples): a quad of ``eta`` 1e20
     bends the camera's rays onto its normal, parallel to the floor to 1e-18; the floor, met about
     1e17 away at a cosine of 1e-18, refracts them (``floor.eta`` 1 with a tangent), and the
     tangents of the next level overflow float32 (1e18 x 1e17), to NaN where a zero weight
-    multiplies them. float64 is finite. Kept as a strict xfail until the far hits are bounded."""
+    multiplies them. float64 is finite. The scene's far limit (``jaxrt._scene.FAR``: 1e8 times
+    its size) ends those rays before the floor: finite in both modes."""
     with precision("float32") as dt:
         program, shapes = _program("float32")
         doc = json.loads(json.dumps(WHOLE))
@@ -302,3 +301,64 @@ def test_float32_derivative_along_a_ray_grazing_the_floor_far_away():
                                     {k: jnp.asarray(v, dt) for k, v in values.items()})
         assert np.all(np.isfinite(np.asarray(image)))
         assert np.all(np.isfinite(np.asarray(d_image)))
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in g.values())
+
+
+def _whole_with(camera, shapes, lights, values, dtype):
+    """:data:`WHOLE` with its camera, shapes (in order) and lights updated, every colour 0, every
+    eta 1, and then ``values``: its image, gradient and forward-mode derivative (:func:`_program`)."""
+    program, shapes_of = _program(dtype)
+    doc = json.loads(json.dumps(WHOLE))
+    doc["camera"].update(camera)
+    for shape, fields in zip(doc["shapes"], shapes):
+        shape.update(fields)
+    for light, fields in zip(doc["lights"], lights):
+        light.update(fields)
+    vals = {k: np.zeros(s) for k, s in shapes_of}
+    vals.update({k: np.ones(()) for k, s in shapes_of if k.endswith(".eta")})
+    vals.update({k: np.asarray(v) for k, v in values.items()})
+    dt = np.dtype(dtype)
+    return program(_geometry(jaxrt.scene_from_dict(doc)), {k: jnp.asarray(v, dt) for k, v in vals.items()})
+
+
+def test_float32_forward_derivative_with_a_huge_eta_beside_an_index_of_1():
+    """Found by the whole-scene property (500 examples, seed 2): a glass of eta 1e30 and a floor
+    of eta 1 + 1e-12 (1 in float32), every colour 0: the derivative along ``floor.eta`` was NaN.
+    Fresnel's quotients took the indices themselves, and their derivatives divide by the squared
+    denominators (~ eta^2 = 1e60, past float32's 3.4e38); past ``QUOTIENT_LIMIT`` they are now
+    taken in the clamped ratio (``jaxrt._optics._quotients``)."""
+    with precision("float32"):
+        image, g, d_image = _whole_with(
+            {"eye": [0.0, 9020.0, 15000.0], "look_at": [-1910.0, -1320.0, 328.0]},
+            [{"point": [0.0, -386.0, 0.0], "normal": [0.119, 1.0, 0.238]},
+             {"center": [0.0, 6630.0, 0.0], "radius": 10.9},
+             {"center": [3960.0, -5950.0, -0.0337], "radius": 6730.0},
+             {"corner": [6730.0, 5410.0, -6260.0], "edge1": [2820.0, 0.0, 2480.0], "edge2": [0.0, 3350.0, -951.0]},
+             {"vertices": [[4150.0, 0.0, -4950.0], [6950.0, 0.0, -4950.0], [4150.0, 6730.0, -4950.0]]}],
+            [{"position": [-3650.0, 8530.0, 3190.0]}, {"direction": [0.684, 0.147, -0.39]}],
+            {"glass.eta": 1e30, "floor.eta": 1.000000000001}, "float32")
+        assert np.all(np.isfinite(np.asarray(image))) and np.all(np.isfinite(np.asarray(d_image)))
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in g.values())
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 26): a float32 reverse-mode overflow at eta 1e30")
+def test_float32_gradient_of_an_eta_of_1e30():
+    """Found by the whole-scene property (500 examples, seed 3): a plastic sphere (which also
+    refracts, ``rho_t`` in the structure) of eta 1e30, every colour 0: the float32 gradient of
+    ``plastic.eta`` is NaN (float64 is finite, and so is the forward-mode derivative). The NaN
+    is made where the refracted direction is normalized, by an infinite cotangent times 0; at
+    any scale of the scene, and with the ratio limit lowered to 1e3 too, but not with the big
+    sphere's centre moved the 2e-16 to the origin. Kept as a strict xfail until its source is
+    found."""
+    with precision("float32"):
+        image, g, d_image = _whole_with(
+            {"eye": [0.25, 2.52, 4.0], "look_at": [0.25, 0.0, -1.0], "fov": 179.0},
+            [{"point": [0.0, 0.228, 0.0], "normal": [0.882, 1.0, 0.694]},
+             {"center": [2.22e-16, 0.0, 3.67e-16], "radius": 2.0},
+             {"center": [0.0, -2.0, 1.23], "radius": 1.0},
+             {"corner": [-1.4, 0.055, 1.64], "edge1": [0.496, 0.0, -3.14e-05], "edge2": [0.0, 1.51, 0.0]},
+             {"vertices": [[0.0, 0.0, 1.12], [0.346, 0.0, 1.12], [0.0, 1.82, 1.12]]}],
+            [{"position": [-0.876, 3.75, 0.0]}, {"direction": [0.17, 1.68, 0.0]}],
+            {"plastic.eta": 1e30}, "float32")
+        assert np.all(np.isfinite(np.asarray(image))) and np.all(np.isfinite(np.asarray(d_image)))
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in g.values())

@@ -60,15 +60,17 @@ class Surface(NamedTuple):
     uv: Optional[tuple] = None  # ``(u, v)``, each (N,): texture coordinates, where asked for
 
 
-def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute") -> Hit:
-    """Nearest surface with ``t > tmin`` along each ray; ``kind == MISS`` where there is none.
+def closest_hit(geom: Geometry, o, d, tmin, accel: str = "brute", tmax=None) -> Hit:
+    """Nearest surface with ``t > tmin`` along each ray; ``kind == MISS`` where there is none,
+    or where the nearest is farther than ``tmax`` (the scene's ``far``: ``jaxrt._scene.FAR``).
     ``accel``: how patches are searched (``_patch.resolve``)."""
-    o, d, tmin = jax.lax.stop_gradient((as_v3(o), as_v3(d), tmin))
+    o, d, tmin, tmax = jax.lax.stop_gradient((as_v3(o), as_v3(d), tmin, tmax))
     geom = jax.lax.stop_gradient(geom)
     # computed into memory (``computed``): each consumer would otherwise recompute the whole
     # search; named, so a checkpointed level keeps the search's result for its backward pass
     # instead of searching again (``SEARCH``; ``jaxrt._integrator``)
-    code = checkpoint_name(computed(lambda g, o, d, tmin: _pack(*_closest(g, o, d, tmin, accel)), geom, o, d, tmin), SEARCH)
+    code = checkpoint_name(computed(lambda g, o, d, tmin, tmax: _pack(*_closest(g, o, d, tmin, tmax, accel)),
+                                    geom, o, d, tmin, tmax), SEARCH)
     return _unpack(code)
 
 
@@ -102,7 +104,7 @@ def _present(geom: Geometry):
             yield code, kind, arrays
 
 
-def _closest(geom: Geometry, o: V3, d: V3, tmin, accel: str):
+def _closest(geom: Geometry, o: V3, d: V3, tmin, tmax, accel: str):
     o, d = _full(o, d)
     n = o.shape[0]
     t = jnp.full((n,), jnp.inf, o.dtype)
@@ -114,6 +116,8 @@ def _closest(geom: Geometry, o: V3, d: V3, tmin, accel: str):
         better = tk < t  # ties keep the kind searched first
         t, kind, index = select(better, tk, t), select(better, code, kind), select(better, i, index)
         far = select(better, f, far) if f is not None else far & ~better
+    if tmax is not None:
+        kind = select(t > tmax, MISS, kind)
     return kind, index.astype(jnp.int32), far
 
 
