@@ -338,7 +338,7 @@ def test_closest_hit_packs_kind_index_and_far_root_into_one_integer():
     o, d = rays(4000, 7, origin_box=1.2)  # some inside the big sphere, some outside everything
     o, d = jaxrt._math.V3.of(o), jaxrt._math.V3.of(d)
     hit = jax.jit(lambda o, d: closest_hit(geom, o, d, 1e-6))(o, d)
-    kind, index, far = jax.jit(lambda o, d: _closest(geom, *jaxrt.geometry._full(o, d), 1e-6, "brute"))(o, d)
+    kind, index, far = jax.jit(lambda o, d: _closest(geom, *jaxrt.geometry._full(o, d), 1e-6, None, "brute"))(o, d)
     for a, b in zip(hit, (kind, index, far)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     kinds = set(np.unique(np.asarray(kind)).tolist())
