@@ -251,7 +251,18 @@ def norm(v):
 
 
 def normalize(v):
-    """``v / |v|``; the zero vector maps to zero (with zero gradient)."""
+    """``v / |v|``; the zero vector maps to zero (with zero gradient).
+
+    ``v`` is first divided by the power of two at or above its largest component (exact, and
+    ``v / |v|`` does not depend on the scale, so the value and the derivative are those of
+    ``v`` itself, bit for bit): ``rsqrt``'s derivative, ``|v|^-3``, overflowed float32 for a
+    vector of length 2e-16 (a refracted direction the ray does not follow, at eta 1e30), and
+    its zero cotangent times inf was NaN in reverse mode."""
+    big = jnp.maximum(jnp.maximum(jnp.abs(v.x), jnp.abs(v.y)), jnp.abs(v.z)) if isinstance(v, V3) \
+        else jnp.max(jnp.abs(v), axis=-1)
+    # the exponent clipped to +-100: 2^100 is finite in float32, and a subnormal big stays finite
+    s = jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(big), -jnp.clip(jnp.frexp(big)[1], -100, 100)))
+    v = scale(v, s)
     n2 = dot(v, v)
     ok = n2 > 0
     return where(ok, scale(v, jax.lax.rsqrt(select(ok, n2, 1.0))), 0.0)

@@ -341,15 +341,15 @@ def test_float32_forward_derivative_with_a_huge_eta_beside_an_index_of_1():
         assert all(np.all(np.isfinite(np.asarray(v))) for v in g.values())
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 26): a float32 reverse-mode overflow at eta 1e30")
 def test_float32_gradient_of_an_eta_of_1e30():
     """Found by the whole-scene property (500 examples, seed 3): a plastic sphere (which also
     refracts, ``rho_t`` in the structure) of eta 1e30, every colour 0: the float32 gradient of
-    ``plastic.eta`` is NaN (float64 is finite, and so is the forward-mode derivative). The NaN
-    is made where the refracted direction is normalized, by an infinite cotangent times 0; at
-    any scale of the scene, and with the ratio limit lowered to 1e3 too, but not with the big
-    sphere's centre moved the 2e-16 to the origin. Kept as a strict xfail until its source is
-    found."""
+    ``plastic.eta`` was NaN (float64 was finite, and so was the forward-mode derivative). A
+    camera ray that misses has a refracted direction it never follows, of length 2e-16 here;
+    ``rsqrt``'s derivative in its normalization, ``|v|^-3``, overflowed float32, and the zero
+    cotangent times inf was NaN. :func:`jaxrt._math.normalize` now scales the vector by a power
+    of two first (the same value and derivative, bit for bit; found with a ``custom_vjp`` probe
+    printing the cotangents around it)."""
     with precision("float32"):
         image, g, d_image = _whole_with(
             {"eye": [0.25, 2.52, 4.0], "look_at": [0.25, 0.0, -1.0], "fov": 179.0},
