@@ -258,13 +258,12 @@ def normalize(v):
     ``v`` itself, bit for bit): ``rsqrt``'s derivative, ``|v|^-3``, overflowed float32 for a
     vector of length 2e-16 (a refracted direction the ray does not follow, at eta 1e30), and
     its zero cotangent times inf was NaN in reverse mode."""
+    ok = dot(v, v) > 0  # as before: a vector whose square underflows is the zero vector
     big = jnp.maximum(jnp.maximum(jnp.abs(v.x), jnp.abs(v.y)), jnp.abs(v.z)) if isinstance(v, V3) \
         else jnp.max(jnp.abs(v), axis=-1)
-    # the exponent clipped to +-100: 2^100 is finite in float32, and a subnormal big stays finite
-    s = jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(big), -jnp.clip(jnp.frexp(big)[1], -100, 100)))
-    v = scale(v, s)
+    e = jnp.clip(jnp.frexp(big)[1], -100, 100)  # |v| >= 4e-23 where ok, in float32: |e| <= 75
+    v = scale(v, jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(big), -e)))
     n2 = dot(v, v)
-    ok = n2 > 0
     return where(ok, scale(v, jax.lax.rsqrt(select(ok, n2, 1.0))), 0.0)
 
 

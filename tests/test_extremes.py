@@ -345,7 +345,7 @@ def test_float32_gradient_of_an_eta_of_1e30():
     """Found by the whole-scene property (500 examples, seed 3): a plastic sphere (which also
     refracts, ``rho_t`` in the structure) of eta 1e30, every colour 0: the float32 gradient of
     ``plastic.eta`` was NaN (float64 was finite, and so was the forward-mode derivative). A
-    camera ray that misses has a refracted direction it never follows, of length 2e-16 here;
+    ray has a refracted direction it never follows (its weight is 0), of length 2e-16 here;
     ``rsqrt``'s derivative in its normalization, ``|v|^-3``, overflowed float32, and the zero
     cotangent times inf was NaN. :func:`jaxrt._math.normalize` now scales the vector by a power
     of two first (the same value and derivative, bit for bit; found with a ``custom_vjp`` probe
