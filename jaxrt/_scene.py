@@ -40,13 +40,20 @@ DEFAULT_UV = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
 FAR = 1e8
 
 
+def _half_diagonal(points: np.ndarray) -> tuple[float, float]:
+    """The half diagonal of the points' bounding box as ``(scale, norm)``, their product (kept
+    apart so that no step overflows); ``scale`` 0 where the box is a point."""
+    half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
+    scale = float(np.max(np.abs(half)))
+    return scale, float(np.linalg.norm(half / scale)) if scale > 0 else 0.0
+
+
 def far_limit(points: np.ndarray) -> float:
     """``FAR`` times the diagonal of the points' bounding box (the shapes' extents, the camera's
     eye); inf (no limit) where the box is a point or the product overflows."""
-    half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
-    scale = float(np.max(np.abs(half)))
+    scale, norm = _half_diagonal(points)
     with np.errstate(over="ignore"):
-        return float(np.float64(2.0 * FAR) * scale * np.linalg.norm(half / scale)) if scale > 0 else math.inf
+        return float(np.float64(2.0 * FAR) * scale * norm) if scale > 0 else math.inf
 
 
 @dataclass(frozen=True)
@@ -191,9 +198,8 @@ class _Loader:
         if "epsilon" in s:
             epsilon = r.number(s["epsilon"], "render.epsilon", gt=0)
         else:
-            half = points.max(0) / 2 - points.min(0) / 2  # half the box's extent; never overflows
-            scale = float(np.max(np.abs(half)))
-            epsilon = 2e-4 * scale * float(np.linalg.norm(half / scale)) if scale > 0 else 1e-4
+            scale, norm = _half_diagonal(points)
+            epsilon = 2e-4 * scale * norm if scale > 0 else 1e-4
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
     def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...], tuple[Texture, ...]]:
