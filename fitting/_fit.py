@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import time
@@ -171,6 +172,7 @@ EDGE_GRAD = ("auto", "ad")
 SWITCH_RATIO, CRAWL = 0.5, 3  # see _Run.maybe_switch
 POLISH_RTOL, POLISH_ATOL = 1e-3, 1e-6  # ... where the pixel derivative's solve has converged
 LANDING_CHECKS = 2  # at most this many jumps off a stationary point of the point-sampled loss
+RECENT = 4  # evaluations a solve keeps, to reuse at a point it comes back to (a landing check at Brent's best)
 
 
 def edge_paths(scenes, comps: Sequence[Component], spp: Optional[int]) -> tuple[str, ...]:
@@ -205,18 +207,27 @@ class _Run:
         self.solver_s = 0.0
         self.hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
         self.best_u, self.best_loss, self.last_u = None, math.inf, None
-        self.last = None  # (u, evaluation) of the last evaluation
+        self.recent = collections.OrderedDict()  # u's bytes -> evaluation, the last RECENT of them
 
     def evaluate(self, u, pixel=None):
         ev = self.problem.evaluate(_params.to_user(self.comps, u), self.pixel if pixel is None else pixel)
-        self.last = (np.asarray(u, np.float64), ev)
+        key = np.asarray(u, np.float64).tobytes()
+        self.recent.pop(key, None)
+        self.recent[key] = ev
+        while len(self.recent) > RECENT:
+            self.recent.popitem(last=False)
         return ev
 
     def plain_at(self, u):
-        """The last evaluation with its plain-AD Jacobian if it was at ``u``, else None."""
-        if self.last is not None and np.array_equal(self.last[0], np.asarray(u, np.float64)):
-            return self.last[1].plain()
-        return None
+        """A recent evaluation at ``u`` with its plain-AD Jacobian, else None."""
+        ev = self.recent.get(np.asarray(u, np.float64).tobytes())
+        return ev.plain() if ev is not None else None
+
+    def pixel_at(self, u):
+        """The evaluation at ``u`` with the pixel derivative: a recent one at ``u`` with the two
+        values of the difference added (:meth:`Problem.with_pixel`), else a new one."""
+        ev = self.plain_at(u)
+        return self.problem.with_pixel(ev) if ev is not None else self.evaluate(u, pixel=True)
 
     def record(self, u, loss, gnorm):
         u = np.asarray(u, np.float64)
@@ -300,7 +311,7 @@ class _Run:
         pixel derivative sees across the crossings; at the true optimum its step is ~0 or leads
         nowhere lower."""
         p = self.problem
-        delta = self._gauss_newton_step(evp if evp is not None else self.evaluate(u, pixel=True))
+        delta = self._gauss_newton_step(evp if evp is not None else self.pixel_at(u))
         x = _params.to_user(self.comps, u)
         cols = p.edge_columns
         d_eta = np.abs(delta[cols])
@@ -448,7 +459,9 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
     the loss values, and check the landing with the pixel derivative.
 
     - **Scan** (:func:`_scan`): a bounded unknown (eta, a colour channel) is first scanned at 12
-      points across its interval; the bracket is the lowest point and its neighbours.
+      points across its interval, values alone (:meth:`Problem.value`, about 0.7 of a
+      Jacobian's cost); the bracket is the lowest point and its neighbours, and Brent starts
+      with the Jacobian at that point.
     - **Bracket** (:func:`_bracket`, an unbounded unknown or a lowest point at the scan's end),
       from the derivative at the start (the pixel derivative for
       an edge eta): a first step of its Gauss-Newton length downhill (at least 4 difference
@@ -494,6 +507,11 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
         budget["evals"] += 1
         return keep(u, run.evaluate(np.array([u]), pixel=False))
 
+    def value(u):  # the loss alone (the scan): about 0.7 of a Jacobian's cost
+        budget["evals"] += 1
+        ev = run.problem.value(_params.to_user(run.comps, np.array([u])))
+        return float(ev.loss) if math.isfinite(ev.loss) else math.inf
+
     def tol(u):  # Brent's tolerance in u: 0.01 rtol of the user value
         return 0.01 * rtol * max(abs(float(c.constraint.forward(u))), 1e-12) / max(
             abs(float(c.constraint.derivative(u))), 1e-300) + 1e-12 * (1.0 + abs(u))
@@ -506,8 +524,13 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
     gn[u] = gauss_newton(u, ev0.plain() if ev0.pixel else ev0)[0]
     run.pixel, run.switched_at = False, 0  # the start's derivative gives the direction; values from here
     t = None  # the first bracketing step: from the derivative at the start, the landing's length after a jump
-    found = _scan(f, u, loss, budget) if c.constraint.kind == _params.INTERVAL and max_steps > len(SCAN) else None
+    found = _scan(value, u, loss, budget) if c.constraint.kind == _params.INTERVAL and max_steps > len(SCAN) else None
+    if found is not None and found[1] != u:  # the scan's lowest point, with its Jacobian (Brent's first step)
+        lo, mid, hi, _ = found
+        found = (lo, mid, hi, f(mid))
     for landing in range(LANDING_CHECKS + 1):
+        if found is None and landing == 0 and run.problem.edge_paths:
+            ev = run.problem.with_pixel(ev)  # the start's pixel derivative gives the bracket's direction
         _, g, H = gauss_newton(u, ev)
         if t is None:
             t_min = max(4.0 * diff_step(u), 100.0 * tol(u))
@@ -765,7 +788,8 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     try:
         problem = Problem(scenes, comps, tgts, sqrtws, render_kw, paths)
         setup_s = time.perf_counter() - t0
-        ev0 = problem.evaluate(x0, pixel=bool(paths))
+        # the bracket takes its direction from the start's pixel derivative only where its scan fails
+        ev0 = problem.evaluate(x0, pixel=bool(paths) and solver != "bracket")
     except ValueError as e:  # jaxrt's checks of spp, max_depth, sampler, ...
         raise FitError(str(e)) from None
     _check_start(ev0, comps)

@@ -1,15 +1,16 @@
 """Residuals ``sqrt(w) (render - target)`` per pixel and channel, and their forward-mode Jacobian.
 
-The *view program* (one per scene content, varied parameter set and render options) is
-``x -> (r, J, D, dropped)``: the residual, its forward-mode Jacobian in user units (one tangent
-per fitted parameter, a colour's channels split by image channel), and, when asked at run time,
-the pixel derivative ``D`` of the refracting ``eta`` paths (:func:`view_program`).
-It is the expensive program (the whole renderer and its JVP); it is cached by the scene's
-content, so fits with other start values, other solvers or other parameters of the same scene
-reuse it, and JAX's persistent cache (:func:`jaxrt.enable_cache`) keeps it between processes.
+The *view programs* (two per scene content, varied parameter set and render options,
+:func:`view_programs`): the *value* ``x -> r``, the residual alone, and the *Jacobian*
+``x -> (r, J)``, with its forward-mode Jacobian in user units (one tangent per fitted parameter,
+a colour's channels split by image channel). The pixel derivative of a refracting ``eta``
+(:meth:`Problem.with_pixel`) is two values. They are cached by the scene's content, so fits
+with other start values, other solvers or other parameters of the same scene reuse them, and
+JAX's persistent cache (:func:`jaxrt.enable_cache`) keeps them between processes; each
+compiles at its first call, so a fit pays only for the one it uses.
 ``x`` is padded with inert slots (free: a slot is a scalar) to a multiple of 4, or to the size
 of an already compiled program of at most twice the slots. The tangents are not free (each is
-about as costly as the render itself: at 160x120, spp 4, the glass checker's view program takes
+about as costly as the render itself: at 160x120, spp 4, the glass checker's Jacobian takes
 0.2 s with one tangent and 0.49 s with four), so their count is the parameter count rounded up
 to a power of two (:func:`tangent_count`): exactly one for a one-parameter fit.
 
@@ -28,7 +29,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -217,29 +218,40 @@ def tangent_count(g: int, compiled=()) -> int:
     return min(fits) if fits else 1 << (max(g, 1) - 1).bit_length()
 
 
-@functools.lru_cache(maxsize=32)
-def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tuple = ()):
-    """``(x, idx, base, target, sqrtw, G, pixel, steps) -> (r, T, D, dropped)`` for one view, jit-compiled
-    (cached).
+class ViewPrograms(NamedTuple):
+    """The two compiled programs of one view (:func:`view_programs`) and the sizes of ``(x, G)``
+    the Jacobian program has been called with so far."""
 
-    ``T[j] = (dr/dx) G[j]``: the plain-AD derivative (of the point samples) along each row of
-    ``G``, one forward-mode tangent each. :class:`Problem` gives one row per fitted *parameter*
-    (the three channels of a colour together) and splits the result into the Jacobian's
-    columns by image channel: channel ``c`` of a colour (``rho``, ``rho_s``, ``rho_r``, ``rho_t``,
-    light power or irradiance, ``ambient``, ``background``) reaches only channel ``c`` of the
-    image, the shading being per channel and every branch choice carrying no derivative. A colour
-    costs one tangent instead of three (the bundled scene's four parameters: 4 tangents, not 8;
-    0.51 s against 0.74 s a Jacobian at 160x120, spp 4). ``edges`` lists the
-    offsets of the ``eta`` entries whose *pixel* derivative ``D`` (one column each) is the
-    central difference of the antialiased residual with common samples,
-    ``(r(eta + h) - r(eta - h)) / 2h`` (see :mod:`jaxrt._edge`; ``h`` from ``steps``, one per
-    edge, an argument: any step, one program), computed only where ``pixel`` is
-    true (a ``lax.cond`` on an argument: zeros otherwise, at no cost), with both renders from
-    one renderer body (``lax.map``). So one compiled program serves the value, the Jacobian and
-    the pixel derivative, in both phases of a fit.
+    value: Any  # (x, idx, base, target, sqrtw) -> (r, dropped)
+    jacobian: Any  # (x, idx, base, target, sqrtw, G) -> (r, T, dropped)
+    sizes: set
+
+
+@functools.lru_cache(maxsize=32)
+def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple) -> ViewPrograms:
+    """The value and the Jacobian program of one view, jit-compiled (cached) and kept on disk
+    between processes (:class:`jaxrt.Stored`) once the cache is on.
+
+    ``value(x, idx, base, target, sqrtw) -> (r, dropped)``: the residual alone (the render and
+    nothing else). ``jacobian(x, idx, base, target, sqrtw, G) -> (r, T, dropped)``: the residual
+    and ``T[j] = (dr/dx) G[j]``, the plain-AD derivative (of the point samples) along each row
+    of ``G``, one forward-mode tangent each. :class:`Problem` gives one row per fitted
+    *parameter* (the three channels of a colour together) and splits the result into the
+    Jacobian's columns by image channel: channel ``c`` of a colour (``rho``, ``rho_s``,
+    ``rho_r``, ``rho_t``, light power or irradiance, ``ambient``, ``background``) reaches only
+    channel ``c`` of the image, the shading being per channel and every branch choice carrying
+    no derivative. A colour costs one tangent instead of three (the bundled scene's four
+    parameters: 4 tangents, not 8; 0.51 s against 0.74 s a Jacobian at 160x120, spp 4).
+
+    Why two programs and not one: a value costs about 0.7 of a Jacobian of one tangent (0.11-0.15 s
+    against 0.17-0.20 s for the glass checker at 160x120, spp 4, max_depth 5), and a third of a
+    one-unknown fit's evaluations need the value alone (its scan of the interval, the pixel
+    derivative's two renders); the two together compile in the time one program holding both
+    took (a cold one-eta fit's first calls: 20.2 s either way) and load from the persistent
+    cache as fast; a fit that needs no value (no refraction fitted, more than one unknown)
+    never compiles it. Both take the parameters as values (any start, any step, one program).
     """
     scene, kw = key.scene, dict(render_kw)
-    sizes: set[tuple[int, int]] = set()  # the sizes of (x, G) compiled so far
 
     def params_of(full):
         return {name: full[o:o + math.prod(s)].reshape(s)
@@ -251,50 +263,39 @@ def view_program(key: _SceneKey, layout: ViewLayout, render_kw: tuple, edges: tu
         r = (sqrtw * (image - target)).ravel()
         return r, (r, info["dropped_weight"])
 
-    def differences(x, idx, base, sqrtw, steps):
-        full = base.at[idx].set(x)
-        cols = []
-        for off, step in zip(edges, steps):
-            eta = full[off]
-            # a step of at most a quarter of eta keeps it positive
-            h = jnp.minimum(step, 0.25 * eta)
-            images = jax.lax.map(lambda s: jaxrt.render(scene, params_of(full.at[off].add(s * h)), **kw),
-                                 jnp.asarray([1.0, -1.0], eta.dtype))
-            cols.append((sqrtw * (images[0] - images[1])).ravel() / (2.0 * h))
-        return jnp.stack(cols, axis=1)
+    @jax.jit
+    def value(x, idx, base, target, sqrtw):
+        r, (_, dropped) = residual(x, idx, base, target, sqrtw)
+        return r, dropped
 
     @jax.jit
-    def program(x, idx, base, target, sqrtw, G, pixel, steps):
+    def jacobian(x, idx, base, target, sqrtw, G):
         def along(t):
             return jax.jvp(lambda x: residual(x, idx, base, target, sqrtw), (x,), (t,), has_aux=True)
 
         # the primal does not depend on the tangent: computed once, as in jax.jacfwd
         r, jac, (_, dropped) = jax.vmap(along, out_axes=(None, 0, None))(G)
-        if edges:
-            D = jax.lax.cond(pixel, lambda: differences(x, idx, base, sqrtw, steps),
-                             lambda: jnp.zeros((r.size, len(edges)), r.dtype))
-        else:
-            D = jnp.zeros((r.size, 0), r.dtype)
-        return r, jac, D, dropped
+        return r, jac, dropped
 
     # kept on disk between processes (traced once per structure, ever) once the cache is on
-    stored = jaxrt.Stored(program, "view", repr((str(key.key[0]), key.key[1], layout, render_kw, edges)),
-                          packages=("fitting",))
-    return stored, sizes
+    what = repr((str(key.key[0]), key.key[1], layout, render_kw))
+    return ViewPrograms(jaxrt.Stored(value, "value", what, packages=("fitting",)),
+                        jaxrt.Stored(jacobian, "view", what, packages=("fitting",)), set())
 
 
 # ----------------------------------------------------------------------------- the problem
 
 
 class Evaluation:
-    """Residuals ``r`` (n,), Jacobian ``J`` (n, k) in user units, dropped path weight per view.
-    ``pixel``: whether the ``eta`` columns of ``J`` are the pixel derivative (else plain AD)."""
+    """Residuals ``r`` (n,), Jacobian ``J`` (n, k) in user units (``None``: a value alone, see
+    :meth:`Problem.value`), dropped path weight per view. ``pixel``: whether the ``eta`` columns
+    of ``J`` are the pixel derivative (else plain AD)."""
 
     __slots__ = ("x", "r", "J", "dropped", "pixel", "J_ad")
 
     def __init__(self, x, r, J, dropped, pixel=False, J_ad=None):
         self.x, self.r, self.J, self.dropped, self.pixel = x, r, J, dropped, pixel
-        self.J_ad = J if J_ad is None else J_ad  # the plain-AD Jacobian (the same program computes both)
+        self.J_ad = J if J_ad is None else J_ad  # the plain-AD Jacobian (the pixel columns replace its eta columns)
 
     def plain(self) -> "Evaluation":
         """The same evaluation with the plain-AD Jacobian."""
@@ -310,7 +311,10 @@ class Problem:
 
     ``edge_paths``: the ``eta`` paths whose derivative can be taken as the pixel's
     (``evaluate(x, pixel=True)``), with the step of :func:`jaxrt._edge.auto_step`.
-    Times every evaluation (``timing``): the first call of each program apart (it compiles).
+    Times every evaluation (``timing``): the first call of each program apart (it compiles, or
+    loads from the persistent cache). ``timing["calls"]`` counts the renders after those (a
+    Jacobian or a value each), ``value_calls`` those of the value program, ``pixel_calls`` the
+    evaluations with the pixel derivative.
     """
 
     def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict,
@@ -335,64 +339,96 @@ class Problem:
             steps = [_edge.auto_step(scene, spp, p) for p in self.edge_paths]
             for p, h in zip(self.edge_paths, steps):
                 self.steps[p] = min(self.steps.get(p, math.inf), h)
-            edges = tuple(layout.offsets[layout.names.index(p)] for p in self.edge_paths)
-            program, sizes = view_program(_SceneKey(scene), layout, kw, edges)
-            size = padded(self.k, {a for a, _ in sizes})
-            gsize = tangent_count(g, {b for a, b in sizes if a == size})
+            programs = view_programs(_SceneKey(scene), layout, kw)
+            size = padded(self.k, {a for a, _ in programs.sizes})
+            gsize = tangent_count(g, {b for a, b in programs.sizes if a == size})
             idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
             G = np.zeros((gsize, size))
             G[self.group, np.arange(self.k)] = 1.0
-            self.views.append((program, sizes, (size, gsize), jnp.asarray(idx), jnp.asarray(base, dtype),
+            self.views.append((programs, (size, gsize), jnp.asarray(idx), jnp.asarray(base, dtype),
                                jnp.asarray(t, dtype), jnp.asarray(w, dtype), jnp.asarray(G, dtype)))
         self.sqrtw = np.concatenate([np.asarray(w).ravel() for w in sqrtws])
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
         self.shapes = [np.shape(t) for t in targets]
-        self.h = np.array([self.steps[p] for p in self.edge_paths], dtype)  # the difference steps
+        self.h = np.array([self.steps[p] for p in self.edge_paths], np.float64)  # the difference steps
         # which entries of a column the tangent of its group fills: a colour channel's own image
         # channel (residuals are (H, W, 3) raveled), every entry for a scalar
         chan = np.arange(self.n) % 3
         self.column_mask = np.stack([np.ones(self.n, bool) if c is None else chan == c for c in self.channel],
                                     axis=1) if self.k else np.zeros((self.n, 0), bool)
-        self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0}
+        self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0,
+                       "value_calls": 0}
+
+    def _call(self, program, args, value: bool):
+        """One program call, timed: its outputs as host arrays."""
+        t0 = time.perf_counter()
+        with jaxrt.CompileCounter() as counter:
+            out = program(*args)
+            out = tuple(np.asarray(o) for o in out)
+        elapsed = time.perf_counter() - t0
+        if counter.programs:  # compiled (or loaded from the persistent cache) in this call
+            self.timing["first_call_s"] += elapsed
+            for name, sec in counter.programs:
+                self.timing["compile"][name] = self.timing["compile"].get(name, 0.0) + sec
+            self.timing["compile"]["trace+lower"] = (self.timing["compile"].get("trace+lower", 0.0)
+                                                     + counter.trace_s + counter.lower_s)
+        else:
+            self.timing["render_s"] += elapsed
+            self.timing["calls"] += 1
+            self.timing["value_calls"] += int(value)
+        return out
+
+    def _padded(self, x, size: int) -> np.ndarray:
+        return np.concatenate([np.asarray(x, np.float64), np.zeros(size - self.k)]).astype(self.dtype)
 
     def evaluate(self, x, pixel: bool = False) -> Evaluation:
         """Residuals, Jacobian (n, k) and dropped path weight per view at user-unit values ``x``;
-        with ``pixel`` the edge paths' columns are their pixel derivative, with the difference
-        steps :attr:`steps` (from the pixel footprint)."""
+        with ``pixel`` the edge paths' columns are their pixel derivative (:meth:`with_pixel`)."""
         x = np.asarray(x, np.float64)
-        pixel = bool(pixel and self.edge_paths)
-        rs, js, ads, dropped = [], [], [], []
+        rs, js, dropped = [], [], []
         row = 0
         with jax.default_device(self.device):
-            for program, sizes, size, idx, base, t, w, G in self.views:
-                xp = np.concatenate([x, np.zeros(size[0] - self.k)]).astype(self.dtype)
-                t0 = time.perf_counter()
-                with jaxrt.CompileCounter() as counter:
-                    r, T, D, d = program(xp, idx, base, t, w, G, np.bool_(pixel), self.h)
-                    r, T, D = np.asarray(r), np.asarray(T), np.asarray(D)
+            for programs, size, idx, base, t, w, G in self.views:
+                r, T, d = self._call(programs.jacobian, (self._padded(x, size[0]), idx, base, t, w, G), False)
                 # a colour channel's column is its group's tangent in that image channel
-                jac = np.where(self.column_mask[row:row + r.size], T[self.group].T, 0.0)
+                js.append(np.where(self.column_mask[row:row + r.size], T[self.group].T, 0.0))
                 row += r.size
-                elapsed = time.perf_counter() - t0
-                if counter.programs:  # compiled (or loaded from the persistent cache) in this call
-                    self.timing["first_call_s"] += elapsed
-                    for name, sec in counter.programs:
-                        self.timing["compile"][name] = self.timing["compile"].get(name, 0.0) + sec
-                    self.timing["compile"]["trace+lower"] = (self.timing["compile"].get("trace+lower", 0.0)
-                                                             + counter.trace_s + counter.lower_s)
-                else:
-                    self.timing["render_s"] += elapsed
-                    self.timing["calls"] += 1
-                    self.timing["pixel_calls"] += int(pixel)
-                ads.append(jac)
-                if pixel:
-                    jac = jac.copy()
-                    jac[:, self.edge_columns] = D
-                rs.append(r), js.append(jac), dropped.append(float(d))
-                sizes.add(size)
-        J = np.concatenate(js)
-        return Evaluation(x, np.concatenate(rs), J, dropped, pixel, np.concatenate(ads) if pixel else J)
+                rs.append(r), dropped.append(float(d))
+                programs.sizes.add(size)
+        ev = Evaluation(x, np.concatenate(rs), np.concatenate(js), dropped)
+        return self.with_pixel(ev) if pixel and self.edge_paths else ev
+
+    def value(self, x) -> Evaluation:
+        """Residuals and dropped path weight at ``x``, no Jacobian (``J`` is ``None``): the value
+        program, about half the cost of a Jacobian of one tangent."""
+        x = np.asarray(x, np.float64)
+        rs, dropped = [], []
+        with jax.default_device(self.device):
+            for programs, size, idx, base, t, w, _ in self.views:
+                r, d = self._call(programs.value, (self._padded(x, size[0]), idx, base, t, w), True)
+                rs.append(r), dropped.append(float(d))
+        return Evaluation(x, np.concatenate(rs), None, dropped)
+
+    def with_pixel(self, ev: Evaluation) -> Evaluation:
+        """``ev`` (a plain evaluation) with the edge paths' columns replaced by their pixel
+        derivative: the central difference of the antialiased residual with common samples,
+        ``(r(eta + h) - r(eta - h)) / (eta_+ - eta_-)``, two values per edge path (``h`` the
+        difference step :attr:`steps`, at most a quarter of eta, which keeps it positive;
+        ``eta_+-`` the values rendered, in the render's precision). See :mod:`jaxrt._edge`."""
+        if ev.pixel or not self.edge_paths:
+            return ev
+        J = ev.J.copy()
+        for c, step in zip(self.edge_columns, self.h):
+            h = min(float(step), 0.25 * float(ev.x[c]))
+            up, down = ev.x.copy(), ev.x.copy()
+            up[c] += h
+            down[c] -= h
+            rp, rm = self.value(up).r, self.value(down).r
+            span = float(self._padded(up, self.k)[c]) - float(self._padded(down, self.k)[c])
+            J[:, c] = (rp - rm) / span
+        self.timing["pixel_calls"] += 1
+        return Evaluation(ev.x, ev.r, J, ev.dropped, True, ev.J)
 
     def images(self, ev: Evaluation) -> list[np.ndarray]:
         """Weighted residual images per view (masked pixels 0), from an evaluation."""
@@ -406,10 +442,12 @@ class Problem:
 
 def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render_options=None,
            edge_paths: Sequence[str] = ()) -> np.ndarray:
-    """Render ``scene`` with ``values`` (by parameter path) through the program a fit of those paths uses
-    (``edge_paths``: the fit's, see :func:`fitting._fit.edge_paths`).
+    """Render ``scene`` with ``values`` (by parameter path) through the value program of a fit of
+    those paths (``edge_paths``: the fit's, see :func:`fitting._fit.edge_paths`; the program does
+    not depend on them).
 
-    A target made this way costs no compilation of its own when the same paths are fitted next.
+    A target made this way costs no compilation of its own when a fit of the same paths next
+    uses the value program (a fit of one unknown, or one with a pixel derivative).
     """
     from ._params import components, initial_values
 
@@ -423,4 +461,4 @@ def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render
     zero = np.zeros((cam.height, cam.width, 3))
     kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
     problem = Problem([scene], comps, [zero], [np.ones_like(zero)], kw, edge_paths)
-    return problem.images(problem.evaluate(x))[0]
+    return problem.images(problem.value(x))[0]
