@@ -183,14 +183,14 @@ def write_residual_images(exr_paths, png_paths, images) -> None:
 
 
 def plot_convergence(path: str, result, title: str = "") -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Loss and gradient norm per step, a PNG written atomically (matplotlib's object API: no
+    pyplot, no global figure state)."""
+    from matplotlib.figure import Figure
 
     loss = np.asarray(result.loss_history, np.float64)
     grad = np.asarray(result.grad_norm_history, np.float64)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    fig = Figure(figsize=(6.4, 4.0), dpi=100)
+    ax = fig.subplots()
     steps = np.arange(len(loss))
     tiny = np.finfo(np.float64).tiny
     ax.semilogy(steps, np.maximum(loss, tiny), "o-", ms=3, color="C0", label="loss 0.5 sum r^2")
@@ -203,14 +203,12 @@ def plot_convergence(path: str, result, title: str = "") -> None:
     ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right")
     ax.set_title(title or f"{result.solver}: {result.result.split(':')[0]} after {result.steps} steps")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.13, right=0.86, bottom=0.12, top=0.92)  # fixed: tight_layout costs 0.2 s
 
     def write(tmp):
         fig.savefig(tmp, format="png")
-    try:
-        atomic_write(path, write)
-    finally:
-        plt.close(fig)
+
+    atomic_write(path, write)
 
 
 def table(result, truth: Optional[dict] = None) -> str:
