@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -267,4 +267,14 @@ def by_path(comps: Sequence[Component], values) -> dict[str, object]:
             out.setdefault(c.path, []).append(v)
         else:
             out[c.path] = v
+    return out
+
+
+def texture_paths(paths: Sequence[str], scene_params: Mapping[str, Any]) -> list[str]:
+    """The paths of ``paths`` that name a texture (a parameter of shape (H, W, 3))."""
+    out = []
+    for p in paths:
+        base, _ = parse_path(p, scene_params)  # a channel of a texture is an error there
+        if np.ndim(scene_params[base]) == 3:
+            out.append(base)
     return out

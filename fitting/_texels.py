@@ -36,7 +36,7 @@ from __future__ import annotations
 import functools
 import sys
 import time
-from typing import Any, Mapping, Optional, Sequence
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +48,7 @@ from tqdm import tqdm
 import jaxrt
 
 from . import _params
-from ._params import FitError
+from ._params import FitError, texture_paths
 from ._residuals import _SceneKey
 
 TEXTURE_SOLVERS = ("lm", "lbfgs")
@@ -59,16 +59,6 @@ CG_RTOL = 1e-6
 DIAG_FLOOR = 1e-8  # of the largest diagonal entry of J^T J: the smallest damping and preconditioner entry
 STDERR_MAX_UNKNOWNS = 4096  # free unknowns up to which texture fits report standard errors
 PROGRESS_AFTER_S = 5.0  # an LM fit shows a progress bar once it has run this long
-
-
-def texture_paths(paths: Sequence[str], scene_params: Mapping[str, Any]) -> list[str]:
-    """The paths of ``paths`` that name a texture (a parameter of shape (H, W, 3))."""
-    out = []
-    for p in paths:
-        base, _ = _params.parse_path(p, scene_params)  # a channel of a texture is an error there
-        if np.ndim(scene_params[base]) == 3:
-            out.append(base)
-    return out
 
 
 def parse_prior(prior) -> Optional[tuple[str, float]]:

@@ -262,3 +262,16 @@ def test_a_second_fit_in_a_fresh_process_compiles_nothing(files, tmp_path):
     assert sorted(os.listdir(cache)) == entries
     for t in (first, second):
         assert t["steps"] > 0 and t["render_s"] > 0 and t["solver_s"] > 0 and t["load_s"] >= 0
+
+
+def test_the_command_line_imports_no_solver_library_before_it_solves():
+    """optimistix, optax and lineax load where a solver of theirs runs (0.3-0.4 s of a process's
+    start): ``fitting.cli``, ``fitting`` and the one-unknown bracket import none of them."""
+    import subprocess
+    import sys
+
+    code = ("import sys, fitting, fitting.cli, fitting._fit; "
+            "print(sorted(m for m in ('optimistix', 'optax', 'lineax') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
