@@ -442,12 +442,11 @@ class Problem:
 
 def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render_options=None,
            edge_paths: Sequence[str] = ()) -> np.ndarray:
-    """Render ``scene`` with ``values`` (by parameter path) through the value program of a fit of
-    those paths (``edge_paths``: the fit's, see :func:`fitting._fit.edge_paths`; the program does
-    not depend on them).
+    """Render ``scene`` with ``values`` (by parameter path) through a program that a fit of those
+    paths uses (``edge_paths``: the fit's, see :func:`fitting._fit.edge_paths`): the value program
+    where such a fit uses it (one unknown, or a pixel derivative), else the Jacobian program.
 
-    A target made this way costs no compilation of its own when a fit of the same paths next
-    uses the value program (a fit of one unknown, or one with a pixel derivative).
+    A target made this way costs no compilation of its own when the same paths are fitted next.
     """
     from ._params import components, initial_values
 
@@ -461,4 +460,5 @@ def render(scene: jaxrt.Scene, values: dict, *, spp=None, max_depth=None, render
     zero = np.zeros((cam.height, cam.width, 3))
     kw = dict(render_options or {}, spp=spp, max_depth=max_depth)
     problem = Problem([scene], comps, [zero], [np.ones_like(zero)], kw, edge_paths)
-    return problem.images(problem.value(x))[0]
+    uses_value = bool(edge_paths) or len(comps) == 1
+    return problem.images(problem.value(x) if uses_value else problem.evaluate(x))[0]

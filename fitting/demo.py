@@ -61,7 +61,7 @@ def run_demo(out=None, width: int = 160, height: int = 120, spp: int = 4, solver
     truth = {p: np.asarray(v).tolist() for p, v in jaxrt.parameters(scene).items() if p in TRUE_PATHS}
     printer(f"fitting demo: {default_scene_path()} at {width}x{height}, spp {spp}; "
             f"recovering {', '.join(TRUE_PATHS)}")
-    # through the fit's own program (the one with the pixel derivative of glass.eta): no compile of its own
+    # through the value program that the fit's pixel derivative of glass.eta uses: no compile of its own
     target = render(scene, truth, edge_paths=edge_paths([scene], components(list(truth), scene.params), None))
     t1 = time.perf_counter()
     printer(f"target rendered (with compilation) in {t1 - t0:.1f} s")
