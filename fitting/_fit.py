@@ -304,7 +304,8 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
 
     Issue 23: from 1.1 on that checker, Levenberg-Marquardt with the pixel derivative ended at
     2.24, past the optimum 1.5 of a loss monotone in between. Every evaluation counts as a step
-    against ``max_steps``; the history records the evaluations that lower the loss.
+    against ``max_steps``; the history records the evaluations with a Jacobian that lower the
+    loss (of the scan's values, the lowest, evaluated again with its Jacobian).
     """
     c = run.comps[0]
     budget = {"evals": 0, "max": max_steps}
@@ -519,7 +520,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     point sample, when the render has more than one sample per pixel (:func:`edge_paths`): the
     central difference of the antialiased image with common samples, which sees the edges seen
     through the glass move (plain AD misses that motion and stops at false stationary points far
-    from the truth). One solve, one compiled program: the pixel derivative leads into the basin;
+    from the truth; two renders of the value program beside the Jacobian). One solve: the pixel derivative leads into the basin;
     once a step lowers the loss by less than half while eta moves less than the difference step
     (or the solver converges), plain AD takes over for good, the exact derivative of the sampled
     loss between sample crossings, which converges quadratically there; where plain AD
