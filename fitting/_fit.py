@@ -520,8 +520,8 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     point sample, when the render has more than one sample per pixel (:func:`edge_paths`): the
     central difference of the antialiased image with common samples, which sees the edges seen
     through the glass move (plain AD misses that motion and stops at false stationary points far
-    from the truth; two renders of the value program beside the Jacobian). One solve: the pixel derivative leads into the basin;
-    once a step lowers the loss by less than half while eta moves less than the difference step
+    from the truth; two renders of the value program beside the Jacobian). One solve: the pixel
+    derivative leads into the basin; once a step lowers the loss by less than half while eta moves less than the difference step
     (or the solver converges), plain AD takes over for good, the exact derivative of the sampled
     loss between sample crossings, which converges quadratically there; where plain AD
     converges, a landing check (:meth:`_Run.land`) looks along the pixel derivative's step for a
