@@ -521,10 +521,10 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     central difference of the antialiased image with common samples, which sees the edges seen
     through the glass move (plain AD misses that motion and stops at false stationary points far
     from the truth; two renders of the value program beside the Jacobian). One solve: the pixel
-    derivative leads into the basin; once a step lowers the loss by less than half while eta moves less than the difference step
-    (or the solver converges), plain AD takes over for good, the exact derivative of the sampled
-    loss between sample crossings, which converges quadratically there; where plain AD
-    converges, a landing check (:meth:`_Run.land`) looks along the pixel derivative's step for a
+    derivative leads into the basin; once a step lowers the loss by less than half while eta
+    moves less than the difference step (or the solver converges), plain AD takes over for good,
+    the exact derivative of the sampled loss between sample crossings, which converges
+    quadratically there; where plain AD converges, a landing check (:meth:`_Run.land`) looks along the pixel derivative's step for a
     lower loss and goes on from there if it finds one (at most ``LANDING_CHECKS`` times).
     ``"ad"``: plain AD for every parameter.
 
