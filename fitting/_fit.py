@@ -524,8 +524,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     derivative leads into the basin; once a step lowers the loss by less than half while eta
     moves less than the difference step (or the solver converges), plain AD takes over for good,
     the exact derivative of the sampled loss between sample crossings, which converges
-    quadratically there; where plain AD converges, a landing check (:meth:`_Run.land`) looks along the pixel derivative's step for a
-    lower loss and goes on from there if it finds one (at most ``LANDING_CHECKS`` times).
+    quadratically there; where plain AD converges, a landing check (:meth:`_Run.land`) looks
+    along the pixel derivative's step for a lower loss and goes on from there if it finds one
+    (at most ``LANDING_CHECKS`` times).
     ``"ad"``: plain AD for every parameter.
 
     Textures (a path naming a textured field, such as ``floor.rho``: every texel an unknown)
