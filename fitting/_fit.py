@@ -138,9 +138,9 @@ class _Run:
         return ev.plain() if ev is not None else None
 
     def pixel_at(self, u):
-        """The evaluation at ``u`` with the pixel derivative: a recent one at ``u`` with the two
-        values of the difference added (:meth:`Problem.with_pixel`), else a new one."""
-        ev = self.plain_at(u)
+        """The evaluation at ``u`` with the pixel derivative: a recent one at ``u`` (with the two
+        values of the difference added where it has none, :meth:`Problem.with_pixel`), else a new one."""
+        ev = self.recent.get(np.asarray(u, np.float64).tobytes())
         return self.problem.with_pixel(ev) if ev is not None else self.evaluate(u, pixel=True)
 
     def record(self, u, loss, gnorm):
@@ -319,7 +319,7 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
     def keep(u, ev) -> float:
         """The loss at ``u``: its Gauss-Newton step kept, recorded when it is the lowest yet."""
         uu = np.array([u])
-        loss = float(ev.loss) if math.isfinite(ev.loss) else math.inf
+        loss = _finite_loss(ev)
         gn[u] = gauss_newton(u, ev)[0]
         if loss < run.best_loss:
             run.record(uu, loss, float(np.linalg.norm(_grad(run.comps, uu, ev))))
@@ -331,8 +331,7 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
 
     def value(u):  # the loss alone (the scan): about 0.7 of a Jacobian's cost
         budget["evals"] += 1
-        ev = run.problem.value(_params.to_user(run.comps, np.array([u])))
-        return float(ev.loss) if math.isfinite(ev.loss) else math.inf
+        return _finite_loss(run.problem.value(_params.to_user(run.comps, np.array([u]))))
 
     def tol(u):  # Brent's tolerance in u: 0.01 rtol of the user value
         return 0.01 * rtol * max(abs(float(c.constraint.forward(u))), 1e-12) / max(
@@ -381,6 +380,11 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
         u = float(np.asarray(u_j)[0])
         t, loss = max(abs(u - x), 100.0 * tol(u)), keep(u, ev)
     return _result_text("successful")
+
+
+def _finite_loss(ev) -> float:
+    """An evaluation's loss, inf where it is not finite (Brent compares losses)."""
+    return float(ev.loss) if math.isfinite(ev.loss) else math.inf
 
 
 def _scan(f, u0: float, f0: float, budget):

@@ -401,7 +401,7 @@ class Problem:
 
     def value(self, x) -> Evaluation:
         """Residuals and dropped path weight at ``x``, no Jacobian (``J`` is ``None``): the value
-        program, about half the cost of a Jacobian of one tangent."""
+        program, about 0.7 of the cost of a Jacobian of one tangent."""
         x = np.asarray(x, np.float64)
         rs, dropped = [], []
         with jax.default_device(self.device):
@@ -425,7 +425,7 @@ class Problem:
             up[c] += h
             down[c] -= h
             rp, rm = self.value(up).r, self.value(down).r
-            span = float(self._padded(up, self.k)[c]) - float(self._padded(down, self.k)[c])
+            span = float(self.dtype.type(up[c])) - float(self.dtype.type(down[c]))  # as rendered
             J[:, c] = (rp - rm) / span
         self.timing["pixel_calls"] += 1
         return Evaluation(ev.x, ev.r, J, ev.dropped, True, ev.J)

@@ -159,8 +159,8 @@ class _Loader:
         pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
         settings = self.settings(doc.get("render", {}), pts)
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
-                     epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names, fresnel=fresnel, settings=settings, file=r.file,
-                     textures=textures)
+                     epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names,
+                     fresnel=fresnel, settings=settings, file=r.file, textures=textures)
 
     def camera(self, c: Any) -> Camera:
         r = self.r
