@@ -10,6 +10,7 @@ from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax.numpy as jnp
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 import jaxrt
 
@@ -489,6 +490,11 @@ def _grad(comps, u, ev) -> np.ndarray:
     return (ev.J * _dxdu(comps, u)).T @ ev.r
 
 
+# The fit's numpy products (J^T r, lstsq, the standard errors' SVD) are matrix-vector sized and
+# run between renders; with more than one BLAS thread, OpenBLAS's workers spin for a while after
+# each call and take a core from the next render (14% of a warm one-eta fit's CPU samples on this
+# 2-core machine, by perf). One thread for the fit's duration; the user's setting is restored after.
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Optional[Mapping[str, Any]] = None,
         mask=None, weights=None, max_steps: int = 100, rtol: Optional[float] = None, atol: Optional[float] = None,
         spp: Optional[int] = None, max_depth: Optional[int] = None, noise_sigma: Optional[float] = None,

@@ -46,6 +46,7 @@ import optimistix as optx
 from tqdm import tqdm
 
 import jaxrt
+from jaxrt._render import batch_mismatch
 
 from . import _params
 from ._params import FitError, texture_paths
@@ -207,9 +208,7 @@ def _batchable(scenes, opts) -> bool:
     and only the render options it takes (no ``accel``, no ``tile``)."""
     if len(scenes) < 2 or set(opts) - set(BATCH_OPTIONS):
         return False
-    first, struct = scenes[0], jax.tree.structure(scenes[0])
-    return all(jax.tree.structure(s) == struct and all(
-        np.shape(a) == np.shape(b) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(s))) for s in scenes[1:])
+    return batch_mismatch(scenes) is None
 
 
 def _stderr(spec, free, prods, loss, n_used, noise_sigma, warnings) -> Optional[np.ndarray]:

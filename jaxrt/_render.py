@@ -371,6 +371,21 @@ def _tiled(scene: Scene, params, seed, plan: Plan, tile: int, progress: Optional
     return image, dropped / (len(starts) * tile)
 
 
+def _batch_structure(scene: Scene):
+    """What must match for scenes to render as one batch: the pytree structure and the leaves'
+    shapes, less the file name and the derived ``epsilon`` (a leaf of the scene: it differs
+    with the eye, and batches as a value)."""
+    light = dataclasses.replace(scene, file=None, settings=dataclasses.replace(scene.settings, epsilon=0.0))
+    return jax.tree.structure(light), [np.shape(x) for x in jax.tree.leaves(light)]
+
+
+def batch_mismatch(scenes) -> Optional[int]:
+    """The index of the first scene that cannot share ``scenes[0]``'s batch in
+    :func:`render_batch`, or ``None`` when all can."""
+    first = _batch_structure(scenes[0])
+    return next((k for k, sc in enumerate(scenes[1:], 1) if _batch_structure(sc) != first), None)
+
+
 def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, max_depth: Optional[int] = None,
                  sampler: Optional[str] = None, seed: Optional[int] = None, fresnel: Optional[str] = None,
                  branching: Optional[str] = None, capacity: Optional[float] = None) -> Float[Array, "B H W 3"]:
@@ -381,7 +396,8 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
     rendered ``B`` times with batched ``params`` (each value with a leading axis of size B).
     ``params`` is a dict of overrides (batched along axis 0 when given per scene) or a list
     of dicts, one per scene. ``mesh`` (a one-axis ``jax.sharding.Mesh``) splits the batch
-    over its devices. Render settings are shared and come from the first scene.
+    over its devices. Render settings are shared and come from the first scene; each scene keeps
+    its own ``epsilon`` (the default one follows the eye: views from other eyes still batch).
     """
 
     dtype = jnp.result_type(float)
@@ -405,12 +421,10 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
         raise ValueError("render_batch needs at least one scene")
     b = len(scenes)
     first = scenes[0]
-    struct = jax.tree.structure(first)
-    for k, sc in enumerate(scenes[1:], 1):
-        if jax.tree.structure(sc) != struct or any(
-                np.shape(x) != np.shape(y) for x, y in zip(jax.tree.leaves(first), jax.tree.leaves(sc))):
-            raise ValueError(f"scene {k} differs in structure from scene 0 (shapes, lights, materials, "
-                             "image size and render settings must match)")
+    k = batch_mismatch(scenes)
+    if k is not None:
+        raise ValueError(f"scene {k} differs in structure from scene 0 (shapes, lights, materials, "
+                         "image size and render settings must match)")
     names = set().union(*(p or {} for p in per_scene))
     for sc in scenes:
         names |= {k for k, v in sc.params.items() if np.any(v != 0)}

@@ -24,6 +24,10 @@ CACHE_ENV = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3", "JAX_PERSISTEN
 
 
 def pytest_configure(config):
+    # numpy's OpenBLAS on one thread in every test process (the workers and the subprocesses
+    # inherit it): its idle threads spin after each call and take a core from the other worker's
+    # compile (fitting.fit limits itself the same way: fitting/_fit.py)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if os.environ.get("JAXRT_TEST_CACHE") == "0":
         # nor the CLIs' own cache (which tests call in-process and in subprocesses): nothing is
         # written under the user's ~/.cache by a test run

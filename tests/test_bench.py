@@ -33,7 +33,7 @@ SCENE = {
     ],
     "lights": [{"type": "point", "position": [2, 4, 3], "power": 300}],
 }
-SPPS, DEPTHS = (1, 16), range(0, 4)
+SPPS, DEPTHS = (1, 16), range(0, 3)  # each depth its own program (about 7 s to compile)
 # every (knob, setting) row the bench must produce for these arguments
 EXPECTED = (
     [("spp", "1 center")] + [("spp", f"16 {s}") for s in ("grid", "stratified", "random")]
@@ -111,7 +111,7 @@ def test_bench_errors_shrink_with_spp_and_depth(bench):
     assert rmse["spp", "16 stratified"] < rmse["spp", "1 center"]
     assert rmse["spp", "16 grid"] < rmse["spp", "1 center"]
     # deeper recursion: the mirror, the glass and the floor's reflection add the light the reference has
-    assert rmse["max_depth", "3"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
+    assert rmse["max_depth", "2"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
     # float32 and float64 at the same samples differ by rounding only
     assert rmse["precision", "float32"] == pytest.approx(rmse["precision", "float64"], abs=1e-4)
     # the general program computes the same image as the specialized one

@@ -206,6 +206,24 @@ def test_single_channel_path(glass):
     assert abs(res.recovered["plastic.rho[0]"] - 0.6) < 1e-6
 
 
+def test_a_fit_runs_numpy_on_one_blas_thread_and_restores_the_setting(glass):
+    """OpenBLAS's idle workers spin after each call and take a core from the next render; a fit
+    limits BLAS to one thread while it runs (threadpoolctl), and gives the setting back."""
+    import threadpoolctl
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    before, seen = blas_threads(), []
+    scene, target = glass
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):
+        outside = blas_threads()
+        fitting.fit(scene, target, ["plastic.rho[0]"], init={"plastic.rho[0]": 0.4}, max_steps=3,
+                    callback=lambda it: seen.append(blas_threads()))
+        assert blas_threads() == outside
+    assert seen and all(s == [1] * len(s) for s in seen) and blas_threads() == before
+
+
 def test_noise_true_values_within_three_standard_errors(glass):
     scene, target = glass
     sigma = 0.01 * float(np.mean(target))

@@ -85,9 +85,15 @@ def test_chunked_levels_give_the_same_gradients_in_both_modes(chunk):
     for k in paths:
         np.testing.assert_allclose(np.asarray(g_chunk[k]), np.asarray(g_whole[k]), rtol=1e-10, atol=1e-12)
         assert np.all(np.isfinite(np.asarray(g_chunk[k])))
-    # against finite differences (eta left out: it moves refracted rays across edges)
-    smooth = {k: v for k, v in p0.items() if k != "glass.eta"}
-    check_grads(loss, (smooth,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+    # forward mode through the chunks: the directional derivative along a tangent of every
+    # parameter is the whole levels' gradient dotted with it (the whole levels' gradients are
+    # checked against finite differences in test_gradients.py: this test compiles two programs
+    # fewer than check_grads' forward, JVP and VJP ones)
+    rng = np.random.default_rng(0)
+    t = {k: jnp.asarray(rng.uniform(0.5, 1.5, np.shape(v))) for k, v in p0.items()}
+    _, d_chunk = jax.jvp(loss, (p0,), (t,))
+    d_whole = sum(float(jnp.sum(g_whole[k] * t[k])) for k in paths)
+    assert float(d_chunk) == pytest.approx(d_whole, rel=1e-10, abs=1e-12)
 
 
 @pytest.mark.slow  # plan variants, each its own program (30-150 s)

@@ -23,7 +23,7 @@ def test_sharded_tiled_and_batched_equal_single_device():
                           capture_output=True, text=True, timeout=900)
     print(proc.stdout)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert proc.stdout.count("ok ") == 14 and "FAIL" not in proc.stdout
+    assert proc.stdout.count("ok ") == 12 and "FAIL" not in proc.stdout
 
 
 def test_tiles_in_process(default_scene_path):
@@ -68,6 +68,28 @@ def test_forward_renders_of_many_samples_are_tiled_to_the_same_image(default_sce
     assert R._auto_tile(R.make_plan(mirrors, spp=4), 12, 9) == 2
     assert R._auto_tile(R.make_plan(mirrors, spp=1), 12, 9) == 5  # 8 rows a tile: two equal tiles of 5
     assert R._auto_tile(R.make_plan(mirrors, spp=4), 12, 2) is None
+
+
+def test_views_whose_derived_epsilon_differs_render_as_one_batch(default_scene_path):
+    """The default ``epsilon`` depends on the eye (the scene's bounding box includes it), so views
+    from other eyes differ in it; it is a value of the scene, not its structure: they batch,
+    each with its own epsilon, in ``render_batch`` and in a texture fit (regression: the views
+    of notebook 06 each compiled their own programs, the fit's step 68 s against 25 s)."""
+    import json
+
+    from fitting._texels import _batchable
+
+    doc = json.load(open(default_scene_path))
+    doc["camera"].update(width=8, height=6)
+    views = []
+    for eye in ([0, 1, 4], [3, 2, 6]):
+        doc["camera"]["eye"] = eye
+        views.append(jaxrt.scene_from_dict(doc))
+    assert views[0].settings.epsilon != views[1].settings.epsilon
+    assert _batchable(views, {"spp": 1, "max_depth": 2})
+    got = np.asarray(jaxrt.render_batch(views, spp=1, max_depth=2))
+    want = np.stack([np.asarray(jaxrt.render(v, spp=1, max_depth=2)) for v in views])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
 
 
 def test_render_batch_rejects_mismatched_structure(default_scene_path):

@@ -18,6 +18,7 @@ assert jax.device_count() == 4, f"expected 4 forced host devices, got {jax.devic
 root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 doc = json.load(open(os.path.join(root, "jaxrt", "scenes", "default.json")))
 doc["camera"].update(width=20, height=15)  # 15 rows: not a multiple of 4 devices, nor of the tile
+doc["render"]["max_depth"] = 2  # the glass's reflection and refraction, one bounce each: the programs compile faster
 scene = jaxrt.scene_from_dict(doc)
 mesh = jax.make_mesh((4,), ("rows",))
 failures = []
@@ -36,7 +37,8 @@ for branching in ("wavefront", "sample"):
     kw = dict(spp=4, sampler="random", max_depth=2, branching=branching, seed=3)
     ref = jaxrt.render(scene, **kw)
     check(f"sharded render ({branching})", jaxrt.render(scene, mesh=mesh, **kw), ref)
-    check(f"tiled render ({branching}, tile 4)", jaxrt.render(scene, tile=4, **kw), ref)
+    if branching == "sample":  # the wavefront's tiles: tests/test_scale_out.py::test_tiles_in_process
+        check(f"tiled render ({branching}, tile 4)", jaxrt.render(scene, tile=4, **kw), ref)
 
 loss = lambda p, **kw: jnp.sum(jaxrt.render(scene, p, spp=1, **kw) ** 2)
 p0 = {"glass.eta": jnp.asarray(1.45), "plastic.rho": jnp.asarray([0.5, 0.2, 0.1]), "plastic.p": jnp.asarray(30.0)}
@@ -54,7 +56,7 @@ for x in (0.0, 0.4, 0.8):
     d["camera"]["eye"] = [x, 1, 4]
     views.append(jaxrt.scene_from_dict(d))
 ref = np.stack([np.asarray(jaxrt.render(v, spp=1)) for v in views])
-check("batched views", jaxrt.render_batch(views, spp=1), ref)
+# unsharded batched views: tests/test_scale_out.py::test_views_whose_derived_epsilon_differs_render_as_one_batch
 check("batched views sharded (3 views on 4 devices)", jaxrt.render_batch(views, spp=1, mesh=mesh), ref)
 etas = jnp.asarray([1.2, 1.5, 1.8, 2.1, 2.4])
 check("batched params", jaxrt.render_batch(scene, {"glass.eta": etas}, spp=1),
