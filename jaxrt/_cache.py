@@ -36,6 +36,8 @@ from typing import Any, Callable, Optional
 import jax
 import numpy as np
 
+from . import _compat
+
 __all__ = ["cache_dir", "enable_cache", "CompileCounter", "Stored"]
 
 _log = logging.getLogger("jaxrt.cache")
@@ -60,7 +62,9 @@ def enable_cache(path: Optional[str] = None) -> Optional[str]:
 
     Call it before the first render: JAX decides once per process, at the first compile,
     whether the cache is used; a later call resets that decision (public
-    ``jax.experimental.compilation_cache`` API).
+    ``jax.experimental.compilation_cache`` API). Called before JAX starts its CPU backend on an
+    AVX-512 CPU, it also has XLA compile for AVX2 (``jaxrt._compat.quiet_cache_loads``: the
+    loader's false ERROR lines on such CPUs), unless ``XLA_FLAGS`` names an ISA.
     """
     global _exported_dir
     if os.environ.get("JAXRT_NO_CACHE", "") not in ("", "0"):
@@ -71,6 +75,7 @@ def enable_cache(path: Optional[str] = None) -> Optional[str]:
         os.makedirs(folder, exist_ok=True)
     except OSError:
         return None
+    _compat.quiet_cache_loads()  # before the backend starts: no false loader errors on AVX-512
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

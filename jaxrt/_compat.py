@@ -8,6 +8,17 @@ when ``jaxrt`` is imported. A ``XLA_FLAGS`` that already names the fusion is lef
 program that started JAX's CPU backend before importing jaxrt must set the flag itself (public
 JAX cannot tell whether the backend has started, so nothing here can). 0.10.1 has neither the bug nor the flag (XLA rejects unknown flags), so nothing
 is set there.
+
+Both releases' XLA:CPU, loading a program from the persistent compilation cache on an AVX-512
+CPU, logs two ERROR lines per program ("Target machine feature +prefer-no-gather is not supported
+on the host machine ... could lead to SIGILL"; jax-ml/jax#38445, openxla/xla#44565): LLVM adds
+the tuning attributes ``+prefer-no-gather``/``+prefer-no-scatter`` for such CPUs, and the
+loader takes them for CPU features the host lacks. The program was compiled on this machine
+and runs right, but a warm ``fitting demo`` printed 42 such lines. :func:`quiet_cache_loads`,
+called by :func:`jaxrt.enable_cache`, compiles for AVX2 there (``--xla_cpu_max_isa=AVX2``),
+whose programs carry no such attributes: no slower here (the bundled scene at 160x120: render
+36-38 against 43-45 ms, gradient 112-146 against 106-142 ms, compile 5.2-5.8 against 6.0 s;
+``python benchmarks/bench_isa.py``). A ``XLA_FLAGS`` that already names an ISA is left as it is.
 """
 
 from __future__ import annotations
@@ -17,6 +28,7 @@ import re
 from importlib import metadata
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+ISA_FLAG = "--xla_cpu_max_isa=AVX2"
 FIRST_BAD = (0, 10, 2)
 
 
@@ -47,3 +59,29 @@ def apply() -> bool:
     os.environ["XLA_FLAGS"] = (flags + " " + YNN_FLAG).strip()
     return True
 
+
+
+def host_has_avx512(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether the CPU reports AVX-512 (``avx512f`` among ``/proc/cpuinfo``'s flags); ``False``
+    where that file is not there (not Linux) or says nothing of it."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def quiet_cache_loads(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """On an AVX-512 CPU, compile for AVX2, whose cached programs load without the loader's
+    false ERROR lines (see the module's docstring). Takes effect only before JAX starts its CPU
+    backend. ``True`` when an ISA is (now or already) named in ``XLA_FLAGS``."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_max_isa" in flags:
+        return True
+    if not host_has_avx512(cpuinfo):
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + ISA_FLAG).strip()
+    return True
