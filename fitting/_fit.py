@@ -84,7 +84,7 @@ class FitResult:
 
 
 EDGE_GRAD = ("auto", "ad")
-SWITCH_RATIO, CRAWL = 0.5, 3  # see _Run.maybe_switch
+SWITCH_RATIO, CRAWL, REJECTS = 0.5, 3, 2  # see _Run.maybe_switch
 POLISH_RTOL, POLISH_ATOL = 1e-3, 1e-6  # ... where the pixel derivative's solve has converged
 LANDING_CHECKS = 2  # at most this many jumps off a stationary point of the point-sampled loss
 RECENT = 4  # evaluations a solve keeps, to reuse at a point it comes back to (a landing check at Brent's best)
@@ -118,7 +118,7 @@ class _Run:
         self.pixel = bool(problem.edge_paths)  # start with the pixel derivative where there is one
         self.switched_at = None
         self.crawl, self.last_d = 0, None  # accepted crawling steps in a row, the last eta step (maybe_switch)
-        self.rejected = False  # whether the last step was rejected
+        self.rejected, self.rejects = False, 0  # whether the last step was rejected; how many in a row
         self.solver_s = 0.0
         self.hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
         self.best_u, self.best_loss, self.last_u = None, math.inf, None
@@ -173,7 +173,7 @@ class _Run:
         return all(abs(delta[c]) < self.problem.steps[p] for c, p in zip(self.problem.edge_columns,
                                                                           self.problem.edge_paths))
 
-    def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged, ev=None) -> bool:
+    def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged, ev=None, u=None) -> bool:
         """Hand over from the pixel derivative to plain AD (for good) where the former has done its
         part; True when it does. The pixel derivative leads into the right basin from far starts,
         but near the optimum it is steeper than the slope of the sampled loss and the steps crawl
@@ -187,15 +187,24 @@ class _Run:
         first two counts a step right after a rejected one (the trust region made it small), nor
         where the pixel derivative's own Gauss-Newton step would still move eta by more than its
         difference step (:meth:`_near`: from 1.1 on a 160x120 checker, a hand-over 0.75 away
-        from the optimum stopped there)."""
+        from the optimum stopped there). Also ``REJECTS`` rejected steps in a row where the pixel
+        derivative's Gauss-Newton step from the iterate ``u`` is near: at the optimum the
+        difference resolves, its model (steeper than the sampled loss, and biased by the
+        samples that cross edges) proposes steps the loss refuses at every length (started at
+        the truth of the bundled scene at 320x240: 22 rejected steps, 21 s, before plain AD took
+        over and converged in 3)."""
         if not self.pixel:
             return False
         accepted = bool(np.any(x_new != x_old))
         after_rejection, self.rejected = self.rejected, not accepted
+        self.rejects = 0 if accepted else self.rejects + 1
         if not accepted:
             self.crawl, self.last_d = 0, None
-            if not converged:
+            if not converged and not (self.rejects >= REJECTS and u is not None and self._near(self.pixel_at(u))):
                 return False
+            self.pixel = False
+            self.switched_at = len(self.hist["loss"]) - 1
+            return True
         d = np.asarray([x_new[c] - x_old[c] for c in self.problem.edge_columns])
         if after_rejection and not converged:
             self.last_d = d  # the trust region, not the optimum, made this step small

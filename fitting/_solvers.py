@@ -145,7 +145,8 @@ def solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rt
             return result_text(result)
         was_pixel = run.pixel
         at_new = np.array_equal(np.asarray(u_eval), np.asarray(new_y))
-        switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate), ev if at_new else None)
+        switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate), ev if at_new else None,
+                                    np.asarray(new_y))
         y = new_y
         if switched:
             # a fresh trust region for the new derivative: the pixel phase's grew on steps that the

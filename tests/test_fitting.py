@@ -366,3 +366,43 @@ def test_bad_input_errors(glass, tmp_path):
     jaxrt.save_image(png, target)
     res = fitting.fit(scene, str(png), ["plastic.p"], init={"plastic.p": 20.0})
     assert any("PNG" in w and "not linear radiance" in w for w in res.warnings)
+
+
+def test_rejected_steps_at_the_pixel_optimum_hand_over_to_plain_ad(monkeypatch):
+    """``_Run.maybe_switch``: ``REJECTS`` rejected steps in a row hand over to plain AD where the
+    pixel derivative's Gauss-Newton step from the iterate moves eta by less than its difference
+    step (its model is off there: from the truth of the bundled scene at 320x240 LM rejected 22
+    steps in a row, 21 s, before this rule), never where that step is still long (far from the
+    optimum, the trust region is what shrinks), never after one rejection alone, and an accepted
+    step starts the count again."""
+    from fitting._fit import REJECTS, _Run
+    from fitting._residuals import Evaluation
+
+    class Stub:  # one unknown, eta, differenced with a step of 1e-3; gn: the pixel Gauss-Newton step
+        edge_paths, edge_columns, steps = ("glass.eta",), [0], {"glass.eta": 1e-3}
+
+        def __init__(self, gn):
+            self.gn = gn
+
+        def evaluate(self, x, pixel):
+            return Evaluation(np.asarray(x, float), np.asarray([-self.gn]), np.ones((1, 1)), [0.0], pixel)
+
+        def with_pixel(self, ev):
+            return ev
+
+    monkeypatch.setattr(_params, "to_user", lambda comps, u: np.asarray(u, float))  # solver units = user units
+    u = x = np.array([1.5])
+
+    def rejections(gn, accepted_after=None):
+        run = _Run(Stub(gn), [], None, 0.0)
+        run.evaluate(u)  # the iterate's evaluation, as the solve made it
+        out = []
+        for i in range(REJECTS):
+            if i == accepted_after:
+                out.append(run.maybe_switch(x, x + 1e-4, 1.0, 0.99, False, None, u))
+            out.append(run.maybe_switch(x, x, 1.0, 1.0, False, None, u))
+        return out, run.pixel
+
+    assert rejections(2e-4) == ([False] * (REJECTS - 1) + [True], False)  # near: plain AD from here
+    assert rejections(0.05) == ([False] * REJECTS, True)  # far: the trust region shrinks, the pixel derivative stays
+    assert rejections(2e-4, accepted_after=REJECTS - 1) == ([False] * (REJECTS + 1), True)
