@@ -205,11 +205,13 @@ def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(
         # eta alone: the other parameters' tangents are symbolic zeros, no AD program is traced
         f = lambda e: jaxrt.render(scene, {"glass.eta": e, "ambient": th[1]}, edge_grad="fd", **kw)
         _, lin_eta = jax.linearize(f, th[0])
-        want = jnp.stack([(plain(th.at[0].add(h)) - plain(th.at[0].add(-h))) / (2 * h),
-                          plain(th.at[1].add(1.0)) - plain(th)], -1)
-        return jax.jacfwd(img)(th), g, lin_eta(t[0]), want
+        return jax.jacfwd(img)(th), g, lin_eta(t[0])
 
-    jac, g, lt_eta, want = modes(th)
+    jac, g, lt_eta = modes(th)
+    # the differences outside the jit: one forward program for the four renders (inside, each
+    # was a copy of its own in the modes' program: the test took 28 s, 23 s without them)
+    want = jnp.stack([(plain(th.at[0].add(h)) - plain(th.at[0].add(-h))) / (2 * h),
+                      plain(th.at[1].add(1.0)) - plain(th)], -1)
     assert float(jnp.max(jnp.abs(want[..., 1]))) > 0.01  # the image depends on the ambient term
     np.testing.assert_allclose(jac, want, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(g, jnp.einsum("hwc,hwcn->n", w, want), rtol=1e-9)
