@@ -224,6 +224,20 @@ class _Run:
             return True
         return False
 
+    def stalled(self, x_old, x_new, loss_old, loss_new, rtol: float, atol: float) -> bool:
+        """Whether an accepted step lowered the loss by at most ``rtol`` of itself while moving
+        every parameter by at most ``atol + rtol`` of its value, in the user's units: the loss has
+        reached its floor (a target the render cannot match, such as one made elsewhere, with
+        other samples). optimistix's Cauchy test reads the solver's variables, where a value at
+        the middle of its range (``rho_s`` 0.5 is 0 as a logit) must settle to ``atol`` (1e-9): on
+        the piecewise-smooth sampled loss that took 35 steps of rejections and 1e-7 steps (a
+        160x120 fit to a 64-spp target). The loss's test has no ``atol``, so a loss falling
+        towards 0 (a target the render matches) is never stalled: it converges as before."""
+        if not np.any(x_new != x_old) or not loss_new <= loss_old:
+            return False
+        return bool(loss_old - loss_new <= rtol * abs(loss_new)
+                    and np.all(np.abs(x_new - x_old) <= atol + rtol * np.abs(x_new)))
+
     def land(self, u, loss, rtol, evp=None):
         """A landing check at a stationary point of plain AD: the Gauss-Newton step of the pixel
         derivative, and the loss along it at 1, 2, 4, ... times its length up to twice the
@@ -655,7 +669,7 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
                 result = _solvers.solve_adam(run, learning_rate, u0, ev0, int(max_steps), rtol, atol)
             else:
                 result = _solvers.solve_optx(run, _solvers.stepper(solver, rtol, atol), u0, ev0, consts,
-                                             int(max_steps), rtol)
+                                             int(max_steps), rtol, atol)
     except KeyboardInterrupt:
         result = "interrupted"
     hist = run.hist

@@ -101,7 +101,7 @@ def _adam(learning_rate: float):
     return opt, update
 
 
-def solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rtol: float) -> str:
+def solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rtol: float, atol: float) -> str:
     kind, lo, hi = consts
 
     def pack(u_eval, ev):
@@ -143,6 +143,8 @@ def solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rt
         fresh = False
         if not bool(result == optx.RESULTS.successful):
             return result_text(result)
+        if not run.pixel and run.stalled(x_old, x_new, loss_old, loss, rtol, atol):
+            terminate = True  # the loss's floor, in the user's units (optimistix reads the solver's)
         was_pixel = run.pixel
         at_new = np.array_equal(np.asarray(u_eval), np.asarray(new_y))
         switched = run.maybe_switch(x_old, x_new, loss_old, loss, bool(terminate), ev if at_new else None,

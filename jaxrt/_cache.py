@@ -124,7 +124,8 @@ class Stored:
     and the source of ``packages`` (always ``jaxrt``): the values closed over, the static
     settings. Every call goes through the exported program (the same XLA program cold and warm,
     so the persistent cache serves it); a program that cannot be exported is called as it is.
-    Arguments are arrays (a pytree of them).
+    Arguments are arrays (a pytree of them); called with tracers (inside another trace), it is
+    the function itself.
     """
 
     def __init__(self, jitted: Callable, name: str, key: str, packages: tuple[str, ...] = ()):
@@ -138,6 +139,10 @@ class Stored:
         if folder is None or os.environ.get("JAXRT_NO_CACHE", "") not in ("", "0"):
             return self.jitted(*args)
         leaves, treedef = jax.tree_util.tree_flatten(args)
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            # called inside a trace (a solver that jit-compiles its loss, such as optimistix's
+            # L-BFGS): the program is part of the caller's, which the persistent cache keeps
+            return self.jitted(*args)
         specs = [jax.ShapeDtypeStruct(np.shape(a), jax.dtypes.canonicalize_dtype(
             a.dtype if hasattr(a, "dtype") else np.result_type(a))) for a in leaves]
         sig = (folder, str(treedef), tuple((s.shape, str(s.dtype)) for s in specs))

@@ -115,3 +115,21 @@ def test_python_scalars_and_arrays_share_one_compiled_program(folder):
     assert [n for n, _ in c.programs].count("jit(call)") == 1, c.programs
     for out, mu in zip(outs, (2.0, 3.0, 4.0)):
         np.testing.assert_array_equal(out, x * mu)
+
+
+def test_called_inside_a_trace_it_is_the_function_itself(folder):
+    """A solver that jit-compiles its loss (optimistix's L-BFGS in a texture fit) calls the
+    stored program with tracers: it is the function itself there, in value and derivative
+    (regression: with the cache on, as every command-line tool has it, such a fit raised a
+    ConcretizationTypeError)."""
+    stored = jaxrt.Stored(jax.jit(_f), "f", "k")
+    x, y = np.linspace(0, 1, 5), np.ones((2, 3))
+    loss = lambda x: jnp.sum(stored(x, y)[0] ** 2)
+    with jaxrt.CompileCounter() as c:
+        value, grad = jax.jit(jax.value_and_grad(loss))(x)
+    assert c.exported == 0 and not (folder.exists() and any(folder.iterdir()))  # nothing exported inside
+    want_value, want_grad = jax.value_and_grad(lambda x: jnp.sum(_f(x, y)[0] ** 2))(x)
+    np.testing.assert_allclose(value, want_value, rtol=1e-12)
+    np.testing.assert_allclose(grad, want_grad, rtol=1e-12)
+    np.testing.assert_array_equal(stored(x, y)[0], jax.jit(_f)(x, y)[0])  # outside a trace: exported as before
+    assert len(list(folder.iterdir())) == 1

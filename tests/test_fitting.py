@@ -406,3 +406,24 @@ def test_rejected_steps_at_the_pixel_optimum_hand_over_to_plain_ad(monkeypatch):
     assert rejections(2e-4) == ([False] * (REJECTS - 1) + [True], False)  # near: plain AD from here
     assert rejections(0.05) == ([False] * REJECTS, True)  # far: the trust region shrinks, the pixel derivative stays
     assert rejections(2e-4, accepted_after=REJECTS - 1) == ([False] * (REJECTS + 1), True)
+
+
+def test_a_loss_at_its_floor_is_stalled_one_falling_towards_zero_is_not():
+    """``_Run.stalled``, the Cauchy test in the user's units that ends a plain-AD solve at the
+    loss's floor (a target the render cannot match: a 160x120 fit of the bundled scene's four
+    materials to a 64-spp target took 44 steps before it, 22 after, to the same values to 5
+    digits): an accepted step that lowers the loss by at most ``rtol`` of itself and moves each
+    parameter by at most ``atol + rtol`` of its value. Never a rejected step, a rise, or a loss
+    that still falls by more than ``rtol`` of itself however small it is (quadratic convergence
+    to a matching target)."""
+    from fitting._fit import _Run
+
+    run = _Run(type("P", (), {"edge_paths": ()})(), [], None, 0.0)
+    x = np.array([1.5, 0.5, 40.0])
+    rtol, atol = 1e-6, 1e-9
+    assert run.stalled(x, x + [1e-7, -1e-7, 1e-5], 0.5468133, 0.5468132999, rtol, atol)
+    assert not run.stalled(x, x, 0.5, 0.5, rtol, atol)  # rejected
+    assert not run.stalled(x, x + [1e-7, 0, 0], 0.5, 0.5000001, rtol, atol)  # the loss rose
+    assert not run.stalled(x, x + [1e-5, 0, 0], 0.5, 0.4999999999, rtol, atol)  # eta still moves by 7e-6 of itself
+    assert not run.stalled(x, x + [1e-7, 0, 0], 0.5, 0.49999, rtol, atol)  # the loss still falls by 2e-5 of itself
+    assert not run.stalled(x, x + [1e-12, 0, 0], 1e-14, 1e-24, rtol, atol)  # towards 0: converging, not stalled
