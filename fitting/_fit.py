@@ -543,7 +543,9 @@ def fit(scene, targets, params: Sequence[str], *, solver: str = "auto", init: Op
     ``bounds``: by path, ``(lo, hi)`` (``hi`` None: only a lower bound) or a number (new upper
     bound); defaults ``(0, 1)`` for colours, ``(1, 4)`` for ``eta``, ``> 0`` otherwise.
     ``rtol``/``atol``: optimistix's Cauchy termination (defaults 1e-6/1e-9 in float64,
-    1e-4/1e-6 in float32). ``spp``, ``max_depth`` and ``render_options`` (``sampler``, ``seed``,
+    1e-4/1e-6 in float32), and the same test in the user's units at the loss's floor (an
+    accepted step that lowers the loss by at most ``rtol`` of itself and moves each value by at
+    most ``atol + rtol`` of itself ends the solve: a target the render cannot match). ``spp``, ``max_depth`` and ``render_options`` (``sampler``, ``seed``,
     ``fresnel``, ``branching``, ``capacity``, ``accel``, ``tile``) go to :func:`jaxrt.render`.
     ``noise_sigma``: the known noise standard deviation of the (weighted) residuals; default:
     estimated as ``RSS / (n - k)``. ``callback(Iteration)`` runs after every step.
