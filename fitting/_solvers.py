@@ -24,11 +24,18 @@ from ._params import forward
 TAGS = frozenset()
 
 
+# optimistix's message for ``singular`` is lineax's advice to whoever calls ``linear_solve``
+# (pass ``AutoLinearSolver(well_posed=False)``, ...), which a fit's user cannot act on
+SINGULAR = ("a step's linear solve failed: the Jacobian lost rank (a parameter the image stopped "
+            "depending on, such as a colour driven to its bound); 'lm', the default, damps such steps")
+
+
 def result_text(result) -> str:
-    """optimistix's ``RESULTS`` item as ``name`` or ``name: message``."""
+    """optimistix's ``RESULTS`` item as ``name`` or ``name: message`` (``singular``: the fit's own
+    message, :data:`SINGULAR`)."""
     for name, item in getattr(optx.RESULTS, "_name_to_item", {}).items():
         if bool(result == item):
-            message = optx.RESULTS[result]
+            message = SINGULAR if name == "singular" else optx.RESULTS[result]
             return name if not message else f"{name}: {message}"
     return optx.RESULTS[result] or "successful"
 

@@ -427,3 +427,17 @@ def test_a_loss_at_its_floor_is_stalled_one_falling_towards_zero_is_not():
     assert not run.stalled(x, x + [1e-5, 0, 0], 0.5, 0.4999999999, rtol, atol)  # eta still moves by 7e-6 of itself
     assert not run.stalled(x, x + [1e-7, 0, 0], 0.5, 0.49999, rtol, atol)  # the loss still falls by 2e-5 of itself
     assert not run.stalled(x, x + [1e-12, 0, 0], 1e-14, 1e-24, rtol, atol)  # towards 0: converging, not stalled
+
+
+def test_a_singular_step_is_reported_in_the_fit_s_words():
+    """optimistix's ``singular`` message is lineax's advice to a ``linear_solve`` caller (pass
+    ``AutoLinearSolver(well_posed=False)``), which a fit's user cannot act on: the result says
+    what happened in the fit's terms instead, and every other result keeps optimistix's text."""
+    import optimistix as optx
+
+    from fitting._solvers import SINGULAR, result_text
+
+    assert result_text(optx.RESULTS.singular) == f"singular: {SINGULAR}"
+    assert "well_posed" not in result_text(optx.RESULTS.singular)
+    assert result_text(optx.RESULTS.successful) == "successful"
+    assert result_text(optx.RESULTS.nonlinear_max_steps_reached).startswith("nonlinear_max_steps_reached: ")
