@@ -173,6 +173,12 @@ class _Run:
         return all(abs(delta[c]) < self.problem.steps[p] for c, p in zip(self.problem.edge_columns,
                                                                           self.problem.edge_paths))
 
+    def hand_over(self) -> bool:
+        """Leave the pixel derivative for plain AD, for good, from the last recorded iterate."""
+        self.pixel = False
+        self.switched_at = len(self.hist["loss"]) - 1
+        return True
+
     def maybe_switch(self, x_old, x_new, loss_old, loss_new, converged, ev=None, u=None) -> bool:
         """Hand over from the pixel derivative to plain AD (for good) where the former has done its
         part; True when it does. The pixel derivative leads into the right basin from far starts,
@@ -202,26 +208,21 @@ class _Run:
             self.crawl, self.last_d = 0, None
             if not converged and not (self.rejects >= REJECTS and u is not None and self._near(self.pixel_at(u))):
                 return False
-            self.pixel = False
-            self.switched_at = len(self.hist["loss"]) - 1
-            return True
+            return self.hand_over()
         d = np.asarray([x_new[c] - x_old[c] for c in self.problem.edge_columns])
         if after_rejection and not converged:
             self.last_d = d  # the trust region, not the optimum, made this step small
             return False
         small = all(abs(di) < self.problem.steps[p] for di, p in zip(d, self.problem.edge_paths))
-        # linear convergence: each eta step shorter than the last and in the same direction
+        # (an accepted step from here on) linear convergence: each eta step shorter than the last and in the same direction
         shrinking = self.last_d is not None and bool(np.all(d * self.last_d > 0) and np.all(abs(d) < abs(self.last_d)))
-        self.crawl = self.crawl + 1 if accepted and small and shrinking and loss_new > SWITCH_RATIO * loss_old else 0
-        if accepted:
-            self.last_d = d
-        loose = accepted and np.all(np.abs(x_new - x_old) <= POLISH_ATOL + POLISH_RTOL * np.abs(x_new)) \
+        self.crawl = self.crawl + 1 if small and shrinking and loss_new > SWITCH_RATIO * loss_old else 0
+        self.last_d = d
+        loose = np.all(np.abs(x_new - x_old) <= POLISH_ATOL + POLISH_RTOL * np.abs(x_new)) \
             and abs(loss_old - loss_new) <= POLISH_ATOL + POLISH_RTOL * abs(loss_new)
         near = ev is None or not ev.pixel or self._near(ev)
         if (converged or loose or self.crawl >= CRAWL) and near:
-            self.pixel = False
-            self.switched_at = len(self.hist["loss"]) - 1
-            return True
+            return self.hand_over()
         return False
 
     def stalled(self, x_old, x_new, loss_old, loss_new, rtol: float, atol: float) -> bool:

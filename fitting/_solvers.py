@@ -172,7 +172,7 @@ def solve_optx(run: _Run, stepper: _Stepper, u0, ev0, consts, max_steps: int, rt
             jump = run.land(np.asarray(y), run.hist["loss"][-1], rtol, ev) if landings < 3 * LANDING_CHECKS else None
             landings += 1
             if jump is None:
-                run.pixel, run.switched_at = False, len(run.hist["loss"]) - 1
+                run.hand_over()
             else:
                 y, ev, (dynamic, static) = jump_to(jump)
                 steps, fresh = steps + 1, True

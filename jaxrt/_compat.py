@@ -16,9 +16,10 @@ the tuning attributes ``+prefer-no-gather``/``+prefer-no-scatter`` for such CPUs
 loader takes them for CPU features the host lacks. The program was compiled on this machine
 and runs right, but a warm ``fitting demo`` printed 42 such lines. :func:`quiet_cache_loads`,
 called by :func:`jaxrt.enable_cache`, compiles for AVX2 there (``--xla_cpu_max_isa=AVX2``),
-whose programs carry no such attributes: no slower here (the bundled scene at 160x120: render
-36-38 against 43-45 ms, gradient 112-146 against 106-142 ms, compile 5.2-5.8 against 6.0 s;
-``python benchmarks/bench_isa.py``). A ``XLA_FLAGS`` that already names an ISA is left as it is.
+whose programs carry no such attributes. The cost (``python benchmarks/bench_isa.py --rounds 5``,
+the bundled scene at 160x120): steady renders 39 against 34 ms, gradients 112 against 107 ms,
+compiles 2-4% faster; a warm ``fitting demo`` within the noise. A ``XLA_FLAGS`` that already
+names an ISA is left as it is.
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ def apply() -> bool:
         return False
     os.environ["XLA_FLAGS"] = (flags + " " + YNN_FLAG).strip()
     return True
-
 
 
 def host_has_avx512(cpuinfo: str = "/proc/cpuinfo") -> bool:
