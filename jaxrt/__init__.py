@@ -1,7 +1,8 @@
 """jaxrt: a differentiable, jit-compiled Whitted ray tracer for the empirical shading model.
 
 Data flows one way: scene file -> :class:`Scene` (static structure + parameters) -> camera
-rays -> intersect -> shade -> recurse -> image.
+rays -> intersect -> shade -> recurse -> image; :func:`trace` and :func:`shade` are the
+render's two passes, for many shadings of one trace.
 """
 
 from . import _compat
@@ -18,6 +19,9 @@ from ._paths import parse_path as parse_path
 from ._render import parameters as parameters
 from ._render import render as render
 from ._render import render_batch as render_batch
+from ._passes import Record as Record
+from ._passes import shade as shade
+from ._passes import trace as trace
 from ._scene import COLOR_FIELDS as COLOR_FIELDS
 from ._tricks import plain as plain
 from ._scene import Scene as Scene
@@ -27,5 +31,5 @@ from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "save_image", "load_image",
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "trace", "shade", "Record", "save_image", "load_image",
            "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain"]

@@ -46,13 +46,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
-from . import _materials
+from . import _lights, _materials
 from ._materials import Materials
 from ._math import V3, dot, normalize, select, take, tangent_zero, uniform_at, where
 from ._tricks import computed, derivative_in_memory
 from ._tricks import move as move_tangent
 from ._optics import refract
-from .geometry import MISS, SEARCH, closest_hit, surface
+from .geometry import MISS, SEARCH, closest_hit, occluded, surface
 
 BRANCHING = ("tree", "wavefront", "sample")
 
@@ -105,6 +105,11 @@ class Rays(NamedTuple):
     w: V3  # path weight (RGB)
     sample: jnp.ndarray  # (N,) index of the pixel sample the ray contributes to
     alive: jnp.ndarray  # (N,) bool
+    # only where a trace is recorded (``trace(..., record=True)``): the candidate each ray came
+    # from, ``parent_slot * K + branch`` (``K`` the branch kinds of the plan, mirror first), and
+    # (``"sample"`` branching with both kinds) the inverse of its branch's probability
+    link: Optional[jnp.ndarray] = None
+    inv: Optional[jnp.ndarray] = None
 
 
 class Branches(NamedTuple):
@@ -116,56 +121,107 @@ class Branches(NamedTuple):
     d: tuple  # per branch: V3, unit
     w: tuple  # per branch: V3
     alive: tuple  # per branch: (N,) bool
+    link: Optional[tuple] = None  # per branch: (N,) int32, recorded traces only (``Rays.link``)
+    inv: Optional[tuple] = None  # per branch: (N,), sampled branches of recorded traces only
 
 
-def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key):
-    """Shade one level; return its contribution per ray and the candidate children."""
+class Frame(NamedTuple):
+    """What the shading pass needs of a level's hits, and all that a recorded trace keeps of
+    them (:class:`LevelRecord`): no position, no search result, nothing of a parameter but the
+    refracting materials' ``eta`` (through ``tir``, and the rays that led here)."""
+
+    missed: jnp.ndarray  # (N,) bool: the ray left the scene (it returns the background)
+    inside: jnp.ndarray  # (N,) bool: it arrived from its shape's inside
+    n: V3  # unit shading normal turned to face the ray
+    v: V3  # unit, toward the ray's origin
+    material: jnp.ndarray  # (N,) int32
+    uv: Optional[tuple]  # ``(u, v)`` texture coordinates, in scenes with textures
+    light_l: tuple  # per light (``jaxrt._lights.rays`` order): V3 toward a point light; None (a constant) else
+    light_g: tuple  # per light: (N,) its visibility times its geometric factor (``L_i = power * g``)
+    tir: Optional[jnp.ndarray] = None  # (N,) bool, where refraction is planned: total internal reflection
+
+
+class LevelRecord(NamedTuple):
+    """Levels of a recorded trace, stacked on a leading axis: each slot's :class:`Frame`, the
+    camera sample it adds to, the candidate of the level before it came from (``Rays.link``: 0
+    on the camera's level), the inverse branch probability of ``"sample"`` branching (else
+    ``None``) and whether it is a ray at all."""
+
+    frame: Frame
+    sample: jnp.ndarray
+    link: jnp.ndarray
+    inv: Optional[jnp.ndarray]
+    alive: jnp.ndarray
+
+
+def _trace_level(plan: Plan, scene, mats: Materials, rays: Rays, tmin, eps, children: bool):
+    """The geometry of one level: its hits' :class:`Frame` (nearest hit, shading frame, each
+    light's shadow ray), the hit points, and, with ``children``, the candidate children's
+    directions and whether each can be a ray (``None`` without)."""
     hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel, scene.far)
     surf = surface(scene.geometry, hit, rays.o, rays.d, texcoords=bool(plan.textures))
     missed = hit.kind == MISS
     v = -rays.d
     inside = dot(surf.ng, rays.d) > 0  # the ray arrives from the shape's inside
-    sign = select(inside, -1.0, 1.0)
-    ng = surf.ng * sign
+    ng = surf.ng * select(inside, -1.0, 1.0)
     n = where(dot(surf.ns, ng) < 0, -surf.ns, surf.ns)
-    at = _materials.at_hits(plan, mats, surf.material, surf.uv)
-    local = _materials.local(plan, scene, at, params, surf, n, v, eps)
-    radiance = where(missed, V3.of(params["background"]), local)
-    contrib = where(rays.alive, rays.w * radiance, 0.0)
-    if depth >= plan.max_depth or not (plan.mirror or plan.refract):
-        return contrib, None
+    ls, gs = [], []
+    if plan.diffuse or plan.phong:
+        for light in _lights.rays(scene.lights, surf.x):
+            blocked = occluded(scene.geometry, surf.x, light.l, eps, light.tmax - eps, plan.accel)
+            ls.append(None if light.directional else light.l)
+            gs.append(select(blocked, 0.0, light.factor))
+    frame = Frame(missed, inside, n, v, surf.material, surf.uv, tuple(ls), tuple(gs))
+    if not children:
+        return frame, surf.x, None, None
     m = surf.material
     live = rays.alive & ~missed
-    eta = at.eta
-    eta1 = select(inside, eta, 1.0)
-    eta2 = select(inside, 1.0, eta)
-    # the derivatives of the cosine and of Fresnel's F computed into memory (``tangent_in_memory``):
-    # in reverse mode, with ``eta`` differentiated, each component of the rays' origins and
-    # directions reran the whole Fresnel and refraction derivative chain
     cos1 = derivative_in_memory(dot(n, v))
-    fres = _materials.fresnel(plan, m, cos1, eta1, eta2)
-    if fres is not None:
-        fres = (derivative_in_memory(fres[0]), fres[1])
-    ds, ws, oks = [], [], []
+    ds, oks = [], []
     if plan.mirror:
-        w_r = at.rho_r
-        if fres is not None:
-            w_r = where(fres[1], w_r * fres[0], w_r)
-        ok = live & take(np.array(plan.can_reflect), m)
         ds.append(normalize(n * (2.0 * cos1) - v))
-        ws.append(rays.w * w_r)
-        oks.append(_carries(plan, ok, ws[-1]))
+        oks.append(live & take(np.array(plan.can_reflect), m))
     if plan.refract:
-        t, tir = refract(v, n, eta1 / eta2, cos1)
-        w_t = at.rho_t
-        if fres is not None:
-            w_t = where(fres[1], w_t * (1.0 - fres[0]), w_t)
-        ok = live & ~tir & take(np.array(plan.can_refract), m)
-        w_t = where(tir, 0.0, w_t)
+        eta = take(mats.eta, m)
+        t, tir = refract(v, n, select(inside, eta, 1.0) / select(inside, 1.0, eta), cos1)
         ds.append(normalize(t))
-        ws.append(rays.w * w_t)
-        oks.append(_carries(plan, ok, ws[-1]))
-    return contrib, Branches(surf.x, rays.sample, tuple(ds), tuple(ws), tuple(oks))
+        oks.append(live & ~tir & take(np.array(plan.can_refract), m))
+        frame = frame._replace(tir=tir)
+    return frame, surf.x, tuple(ds), tuple(oks)
+
+
+def _shade_level(plan: Plan, scene, mats: Materials, params, frame: Frame, w: V3, alive, children: bool):
+    """The shading of one level from its :class:`Frame`: each ray's contribution (its path weight
+    ``w`` times the radiance its hit returns) and, with ``children``, the path weight of each
+    candidate child (mirror, refracted: ``w`` times ``w_r``, ``w_t``)."""
+    at = _materials.at_hits(plan, mats, frame.material, frame.uv)
+    local = _materials.local(plan, scene, at, params, frame)
+    radiance = where(frame.missed, V3.of(params["background"]), local)
+    contrib = where(alive, w * radiance, 0.0)
+    if not children:
+        return contrib, None
+    return contrib, tuple(w * b for b in _materials.branch_weights(plan, at, frame))
+
+
+def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key, record=False):
+    """Trace and shade one level; return its contribution per ray, the candidate children and,
+    with ``record``, its :class:`Frame`."""
+    children = depth < plan.max_depth and (plan.mirror or plan.refract)
+    frame, x, ds, oks = _trace_level(plan, scene, mats, rays, tmin, eps, children)
+    contrib, ws = _shade_level(plan, scene, mats, params, frame, rays.w, rays.alive, children)
+    br = None
+    if children:
+        br = Branches(x, rays.sample, ds, ws, tuple(_carries(plan, ok, w) for ok, w in zip(oks, ws)))
+    return (contrib, br, frame) if record else (contrib, br)
+
+
+def _linked(br: Optional[Branches], start) -> Optional[Branches]:
+    """``br`` with each candidate's ``link`` (``Rays.link``), its parents in slots ``start, start + 1, ...``."""
+    if br is None:
+        return None
+    k = len(br.d)
+    slot = jnp.asarray(start, jnp.int32) + jnp.arange(br.sample.shape[0], dtype=jnp.int32)
+    return br._replace(link=tuple(slot * k + b for b in range(k)))
 
 
 def _gather(br: Branches, src) -> Rays:
@@ -177,10 +233,11 @@ def _gather(br: Branches, src) -> Rays:
     def take(parts):
         out = parts[0][parent]
         for j in range(1, k):
-            out = where(which == j, parts[j][parent], out)
+            out = (where if isinstance(out, V3) else select)(which == j, parts[j][parent], out)
         return out
 
-    return Rays(br.o[parent], take(br.d), take(br.w), br.sample[parent], None)
+    return Rays(br.o[parent], take(br.d), take(br.w), br.sample[parent], None,
+                None if br.link is None else take(br.link), None if br.inv is None else take(br.inv))
 
 
 def _slots(br: Branches):
@@ -248,7 +305,12 @@ def _moved(br: Branches, src, slot) -> Rays:
         return out, (t_o, t_d, t_w, SymbolicZero(jax.typeof(out[3]).to_tangent_aval()))
 
     move.defjvp(jvp, symbolic_zeros=True)
-    return Rays(*move(fields, br.sample, src, slot), None)
+    rays = Rays(*move(fields, br.sample, src, slot), None)
+    if br.link is None:
+        return rays
+    # the record's integers (and branch probabilities, which carry no derivative): plain gathers
+    rest = _gather(br._replace(d=br.link, w=br.link), src)
+    return rays._replace(link=rest.link, inv=rest.inv)
 
 
 class Sink(NamedTuple):
@@ -263,7 +325,9 @@ def _sink(like: Rays, size: int) -> Sink:
     """An empty next level of ``size`` slots, each a copy of ``like``'s first ray: a dead slot
     holds a real ray, so the computations on it (masked, but in the same vectors) stay finite."""
     fill = lambda a: jnp.broadcast_to(a[0], (size,) + a.shape[1:])
-    rays = Rays(like.o.map(fill), like.d.map(fill), like.w.map(fill), fill(like.sample), None)
+    opt = lambda a: None if a is None else fill(a)
+    rays = Rays(like.o.map(fill), like.d.map(fill), like.w.map(fill), fill(like.sample), None, opt(like.link),
+                opt(like.inv))
     return Sink(rays, jnp.zeros((), jnp.int32), jnp.zeros((), like.o.dtype))
 
 
@@ -316,8 +380,17 @@ def _sample_branch(br: Branches, key, offset) -> Branches:
     take_r = u < p_r
     prob = select(take_r, p_r, 1.0 - p_r)
     inv = select(prob > 0, 1.0 / select(prob > 0, prob, 1.0), 0.0)
-    return Branches(br.o, br.sample, (where(take_r, d_r, d_t),), (where(take_r, w_r, w_t) * inv,),
-                    (select(take_r, ok_r, ok_t),))
+    out = Branches(br.o, br.sample, (where(take_r, d_r, d_t),), (where(take_r, w_r, w_t) * inv,),
+                   (select(take_r, ok_r, ok_t),))
+    if br.link is None:
+        return out
+    # recorded: the chosen candidate, and the inverse probability its weight was divided by
+    return out._replace(link=(select(take_r, br.link[0], br.link[1]),), inv=(inv,))
+
+
+def _samples(plan: Plan) -> bool:
+    """Whether the plan samples one branch per ray (``"sample"``, where a ray has two kinds)."""
+    return plan.branching == "sample" and plan.mirror and plan.refract
 
 
 def _carries(plan: Plan, ok, w: V3):
@@ -345,7 +418,7 @@ _KEEP_SEARCH = jax.checkpoint_policies.save_only_these_names(SEARCH)
 
 
 def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | None = None,
-             lazy: bool = False):
+             lazy: bool = False, record: bool = False):
     """``fn`` (one level: rays -> ``(contrib, children)``) on the live rays only; returns
     ``radiance`` plus the level's contributions (added at the rays' pixel samples), and the
     children: placed in ``sink`` chunk by chunk (``place(sink, children) -> sink``,
@@ -385,14 +458,22 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
         split = jax.tree.map(lambda a: a.reshape((chunks, chunk) + a.shape[1:]), rays)
         read = lambda j, r, out: r
     first = jax.tree.map(lambda a: a[:chunk], rays)
-    shapes = None if place else jax.eval_shape(fn, first)[1]  # the children, stacked
+
+    def run(j, r):
+        if not record:
+            return (*fn(r), None)
+        contrib, children, frame = fn(r)
+        return contrib, _linked(children, j * chunk), LevelRecord(frame, r.sample, r.link, r.inv, r.alive)
+
+    # what each chunk stacks: the children (unless placed) and the chunk's record
+    shapes = jax.eval_shape(lambda r: (None if place else run(0, r)[1], run(0, r)[2]), first)
 
     def live(carry, j, x):
         acc, out = carry
         r = read(j, x, out)
-        contrib, children = fn(r)
+        contrib, children, rec = run(j, r)
         acc = acc.map(lambda a, c: a.at[r.sample].add(c), contrib)
-        return (acc, out if place is None else place(out, children)), (None if place else children)
+        return (acc, out if place is None else place(out, children)), (None if place else children, rec)
 
     def skip(carry, j, x):
         return carry, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
@@ -401,10 +482,10 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
         j, x = xs
         return jax.lax.cond(j * chunk < count, live, skip, carry, j, x)
 
-    (radiance, sink), out = jax.lax.scan(step, (radiance, sink), (jnp.arange(chunks), split))
-    if place:
-        return radiance, sink
-    return radiance, jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], out)
+    (radiance, sink), (out, rec) = jax.lax.scan(step, (radiance, sink), (jnp.arange(chunks), split))
+    unchunk = lambda tree: jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], tree)
+    result = (radiance, sink) if place else (radiance, unchunk(out))
+    return (*result, unchunk(rec)) if record else result
 
 
 @dataclass(frozen=True)
@@ -472,9 +553,11 @@ def schedule(plan: Plan, n0: int) -> Schedule:
     return Schedule(n0, capacity, None if chunk < 0 else chunk, both, plan.lazy, levels)
 
 
-def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0):
+def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offset=0, record: bool = False):
     """Radiance of each camera sample (:class:`~jaxrt._math.V3` of ``(N0,)``) and the path weight
-    dropped by capacity limits.
+    dropped by capacity limits; with ``record``, also the levels as :class:`LevelRecord` blocks
+    (a tuple; each block's arrays have a leading axis of levels), which :func:`shade` turns into
+    the same radiance for any values of the parameters that move no ray.
 
     ``rays``: the camera batch, in sample order (``rays.sample == arange(N0)``).
 
@@ -506,7 +589,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             return 0.0 if first is True else e if first is False else select(first, jnp.zeros_like(e), e)
 
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, tmin(e), e,
-                                                plan.max_depth if last else 0, k)
+                                                plan.max_depth if last else 0, k, record)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
         n = rays.alive.shape[0]
         nxt = sched.cap_after(cap)
@@ -517,30 +600,41 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             # the scan is linearized once
             placed = sched.places(last)
             sink = (_in_place(rays) if sched.in_place(n, size) else _sink(rays, size)) if placed else None
-            radiance, out = _chunked(run, rays, sched.chunk, radiance.map(lambda r: r + zero),
-                                     (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
-                                     sink, sched.lazy)
+            radiance, out, *rec = _chunked(run, rays, sched.chunk, radiance.map(lambda r: r + zero),
+                                           (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
+                                           sink, sched.lazy, record)
+            rec = rec[0] if record else None
             if placed:
-                return _filled(out, nxt), radiance, out.dropped
+                return _filled(out, nxt), radiance, out.dropped, rec
             children = out
         else:
-            contrib, children = run(rays)
+            contrib, children, *frame = run(rays)
+            rec = LevelRecord(frame[0], rays.sample, rays.link, rays.inv, rays.alive) if record else None
+            children = _linked(children, 0) if record else children
             # the camera batch is in sample order (``rays.sample == arange``): a plain add, no scatter
             radiance = radiance + contrib if first is True else radiance.map(lambda r, c: r.at[rays.sample].add(c), contrib)
         if last:
-            return None, radiance, jnp.zeros((), radiance.dtype)
+            return None, radiance, jnp.zeros((), radiance.dtype), rec
         rays, lost = _compact(pick(children), nxt, size)
-        return rays, radiance, lost
+        return rays, radiance, lost, rec
 
+    if record:  # every ray says where it came from (``Rays.link``): the camera's from nowhere
+        rays = rays._replace(link=jnp.zeros((n0,), jnp.int32),
+                             inv=jnp.ones((n0,), rays.o.dtype) if _samples(plan) else None)
+    stack = lambda r: jax.tree.map(lambda a: a[None], r)  # one level as a block
+    done = lambda radiance, dropped, blocks: (radiance, dropped, tuple(blocks)) if record else (radiance, dropped)
     if sched.levels == "one":
-        return level(rays, n0, radiance, 0, key, True, first=True)[1], dropped
+        _, radiance, _, rec = level(rays, n0, radiance, 0, key, True, first=True)
+        return done(radiance, dropped, [stack(rec)] if record else ())
     if sched.levels == "unrolled":  # batches doubling per level
-        rays, radiance, lost = level(rays, n0, radiance, 0, key, False, first=True)
-        cap, dropped = sched.cap_after(n0), dropped + lost
+        rays, radiance, lost, rec = level(rays, n0, radiance, 0, key, False, first=True)
+        cap, dropped, blocks = sched.cap_after(n0), dropped + lost, [rec]
         for depth in range(1, plan.max_depth):
-            rays, radiance, lost = level(rays, cap, radiance, depth, key, False)
+            rays, radiance, lost, rec = level(rays, cap, radiance, depth, key, False)
             cap, dropped = sched.cap_after(cap), dropped + lost
-        return level(rays, cap, radiance, plan.max_depth, key, True)[1], dropped
+            blocks.append(rec)
+        _, radiance, _, rec = level(rays, cap, radiance, plan.max_depth, key, True)
+        return done(radiance, dropped, [stack(b) for b in blocks + [rec]] if record else ())
     # The camera's level runs in the loop with the levels after it (one copy of the level's
     # code to compile, not two: the compile time of the bundled scene's gradient 10.3 -> 7.2 s,
     # the same run time), its rays in the slots of a level. The last level, which makes no
@@ -551,8 +645,8 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     rays = _pad(jax.tree.map(lambda a: jnp.broadcast_to(a, (n0,) + a.shape[1:]), rays), room)
 
     def next_level(depth, rays, radiance, dropped):
-        rays, radiance, lost = level(rays, cap, radiance, depth, key, False, first=depth == 0, room=room)
-        return rays, radiance, dropped + lost
+        rays, radiance, lost, rec = level(rays, cap, radiance, depth, key, False, first=depth == 0, room=room)
+        return (rays, radiance, dropped + lost), rec
 
     if sched.levels == "while":
         # nothing differentiated: the levels stop when no ray is left alive (the live rays come
@@ -563,18 +657,18 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             return (depth < plan.max_depth) & rays.alive[0]
 
         def step(carry):
-            return carry[0] + 1, *next_level(*carry)
+            return carry[0] + 1, *next_level(*carry)[0]
 
         _, rays, radiance, dropped = jax.lax.while_loop(more, step, (jnp.int32(0), rays, radiance, dropped))
     else:
         rays, radiance = _differentiable_carry(plan, mats, zero, rays, radiance)
 
         def scan_step(carry, depth):
-            return next_level(depth, *carry), None
+            return next_level(depth, *carry)
 
-        (rays, radiance, dropped), _ = jax.lax.scan(scan_step, (rays, radiance, dropped), jnp.arange(plan.max_depth))
-    radiance = level(rays, cap, radiance, plan.max_depth, key, True)[1]
-    return radiance, dropped
+        (rays, radiance, dropped), recs = jax.lax.scan(scan_step, (rays, radiance, dropped), jnp.arange(plan.max_depth))
+    _, radiance, _, rec = level(rays, cap, radiance, plan.max_depth, key, True)
+    return done(radiance, dropped, [recs, stack(rec)] if record else ())
 
 
 def _differentiable_carry(plan: Plan, mats: Materials, zero, rays: Rays, radiance: V3):
@@ -611,3 +705,43 @@ def _pad(rays: Rays, size: int) -> Rays:
         return rays
     pad = lambda a: jnp.concatenate([a, jnp.zeros((size - n,) + a.shape[1:], a.dtype)])
     return jax.tree.map(pad, rays)
+
+
+def shade(plan: Plan, scene, mats: Materials, params, blocks: tuple, n0: int) -> V3:
+    """Radiance of each camera sample (:class:`~jaxrt._math.V3` of ``(n0,)``) from a recorded
+    trace (``trace(..., record=True)``'s blocks): every level's local terms and child weights
+    (:func:`_shade_level`, the same code the one-pass render runs) from its :class:`Frame`, the
+    path weights carried from each level to the next through the rays' ``link``, no ray
+    intersected. Equal to the render for any values of the parameters that move no ray, where the
+    trace was planned with them (``plan``)."""
+    dtype = blocks[0].frame.n.dtype
+    blank = jnp.zeros((n0,), dtype) + tangent_zero(params)
+    acc = V3(blank, blank, blank)
+    branches = plan.max_depth > 0 and (plan.mirror or plan.refract)
+    prev = None  # the previous level's candidate children's weights, interleaved (``Rays.link``)
+
+    def level(acc, prev, rec: LevelRecord, children: bool):
+        w = prev.map(lambda a: a[rec.link])
+        if rec.inv is not None:
+            w = w * rec.inv
+        contrib, ws = _shade_level(plan, scene, mats, params, rec.frame, w, rec.alive, children)
+        acc = acc.map(lambda a, c: a.at[rec.sample].add(c), contrib)
+        if ws is None:
+            return acc, prev
+        return acc, V3(*(jnp.stack([getattr(b, c) for b in ws], axis=1).reshape(-1) for c in "xyz"))
+
+    for k, block in enumerate(blocks):
+        children = branches and k < len(blocks) - 1
+        slots = block.alive.shape[1]
+        if prev is None:  # the camera's level: every link is 0, its weight 1
+            one = jnp.ones((slots * max(1, int(plan.mirror) + int(plan.refract)),), dtype)
+            prev = V3(one, one, one) + blank[0]
+        if block.alive.shape[0] == 1:
+            acc, prev = level(acc, prev, jax.tree.map(lambda a: a[0], block), children)
+            continue
+
+        def step(carry, rec):
+            return level(*carry, rec, children), None
+
+        (acc, prev), _ = jax.lax.scan(step, (acc, prev), block)
+    return acc

@@ -12,11 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _lights, _shading, _texture
-from ._math import V3, select, take, where
+from ._math import V3, dot, scale, select, take, where
 from ._texture import Texture
 from ._optics import fresnel_exact, fresnel_schlick
-from ._tricks import computed
-from .geometry import occluded
+from ._tricks import computed, derivative_in_memory
 
 FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")  # a material's fields, as the scene format names them
 COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")  # the fields that are colours (3 channels)
@@ -84,23 +83,49 @@ def at_hits(plan, mats: Materials, m, uv=None) -> Materials:
     return computed(lookup, mats, m, uv)
 
 
-def local(plan, scene, at: Materials, params, surf, n, v, eps) -> V3:
-    """Ambient, Lambert and Phong at the hits ``surf`` (normal ``n`` turned to the viewer ``v``),
-    each light's visibility by a shadow ray offset by ``eps``; ``at``: :func:`at_hits`."""
-    zero = jnp.zeros_like(surf.t)
+def local(plan, scene, at: Materials, params, frame) -> V3:
+    """Ambient, Lambert and Phong at a level's hits (``frame``: :class:`jaxrt._integrator.Frame`,
+    which holds each light's direction and its visibility times its geometric factor, so that
+    ``L_i = power * g``); ``at``: :func:`at_hits`."""
+    zero = jnp.zeros(frame.material.shape, frame.n.dtype)
     out = V3(zero, zero, zero)
     if plan.ambient:
         out = out + _shading.ambient(at.rho, V3.of(params["ambient"]))
     if not (plan.diffuse or plan.phong):
         return out
-    for inc in _lights.incident(scene.lights, params, surf.x):
-        blocked = occluded(scene.geometry, surf.x, inc.l, eps, inc.tmax - eps, plan.accel)
-        vis = select(blocked, 0.0, 1.0)
+    fixed = _lights.directions(scene.lights)
+    for path, l, c, g in zip(_lights.paths(scene.lights), frame.light_l, fixed, frame.light_g):
+        l = c if l is None else l
+        li = scale(V3.of(params[path]), g)
         if plan.diffuse:
-            out = out + _shading.lambert(at.rho, inc.li, n, inc.l) * vis
+            out = out + _shading.lambert(at.rho, li, frame.n, l)
         if plan.phong:
-            out = out + _shading.phong(at.rho_s, at.p, inc.li, n, inc.l, v) * vis
+            out = out + _shading.phong(at.rho_s, at.p, li, frame.n, l, frame.v)
     return out
+
+
+def branch_weights(plan, at: Materials, frame) -> tuple:
+    """Per branch kind the plan has (mirror, then refracted), the factor of a ray's path weight
+    that its child of that kind carries: ``rho_r`` (times Fresnel's ``F``) and ``rho_t`` (times
+    ``1 - F``; 0 under total internal reflection, ``frame.tir``)."""
+    cos1 = derivative_in_memory(dot(frame.n, frame.v))
+    eta = at.eta
+    fres = fresnel(plan, frame.material, cos1, select(frame.inside, eta, 1.0), select(frame.inside, 1.0, eta))
+    if fres is not None:
+        # the derivatives of the cosine and of Fresnel's F computed into memory
+        # (``tangent_in_memory``): in reverse mode, with ``eta`` differentiated, each component of
+        # the rays' origins and directions reran the whole Fresnel and refraction derivative chain
+        fres = (derivative_in_memory(fres[0]), fres[1])
+    out = []
+    if plan.mirror:
+        w_r = at.rho_r
+        out.append(w_r if fres is None else where(fres[1], w_r * fres[0], w_r))
+    if plan.refract:
+        w_t = at.rho_t
+        if fres is not None:
+            w_t = where(fres[1], w_t * (1.0 - fres[0]), w_t)
+        out.append(where(frame.tir, 0.0, w_t))
+    return tuple(out)
 
 
 def fresnel(plan, m, cos1, eta1, eta2):

@@ -117,8 +117,9 @@ def _cast(tree, dtype):
     return jax.tree.map(cast, tree)
 
 
-def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
-    """Image rows ``row0 .. row0 + rows - 1`` (``row0`` may be traced) and the dropped weight."""
+def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int, record: bool = False):
+    """Image rows ``row0 .. row0 + rows - 1`` (``row0`` may be traced) and the dropped weight;
+    with ``record``, also the trace's level blocks (:func:`jaxrt._integrator.trace`)."""
     dtype = jnp.result_type(float)
     scene = _cast(scene, dtype)
     key = jax.random.key(seed)
@@ -130,12 +131,16 @@ def _rows(scene: Scene, params, seed, plan: Plan, row0, rows: int):
     rays = Rays(o, d, V3(one, one, one), jnp.arange(n, dtype=jnp.int32), jnp.ones((n,), bool))
     offset = row0 * cam.width * plan.spp
     eps = jnp.asarray(scene.epsilon, dtype)
-    radiance, dropped = trace(plan, scene, _materials.table(scene.materials, params, dtype, plan.textures), params, rays,
-                              jax.random.fold_in(key, 1), eps, offset)
-    # the mean over each pixel's samples per channel, then (rows, width, 3): the samples' radiance
-    # never exists as an (N, 3) array
-    image = radiance.map(lambda c: c.reshape(rows, cam.width, plan.spp).mean(axis=2)).stack()
-    return image, dropped
+    radiance, dropped, *blocks = trace(plan, scene, _materials.table(scene.materials, params, dtype, plan.textures),
+                                       params, rays, jax.random.fold_in(key, 1), eps, offset, record)
+    image = film(radiance, rows, cam.width, plan.spp)
+    return (image, dropped, blocks[0]) if record else (image, dropped)
+
+
+def film(radiance: V3, rows: int, width: int, spp: int):
+    """The pixels ``(rows, width, 3)``: the mean over each pixel's samples per channel (the samples'
+    radiance never exists as an ``(N, 3)`` array)."""
+    return radiance.map(lambda c: c.reshape(rows, width, spp).mean(axis=2)).stack()
 
 
 _render_rows = jax.jit(_rows, static_argnames=("plan", "rows"))
