@@ -219,16 +219,19 @@ def tangent_count(g: int, compiled=()) -> int:
 
 
 class ViewPrograms(NamedTuple):
-    """The two compiled programs of one view (:func:`view_programs`) and the sizes of ``(x, G)``
+    """The compiled programs of one view (:func:`view_programs`) and the sizes of ``(x, G)``
     the Jacobian program has been called with so far."""
 
-    value: Any  # (x, idx, base, target, sqrtw) -> (r, dropped)
-    jacobian: Any  # (x, idx, base, target, sqrtw, G) -> (r, T, dropped)
+    value: Any  # (x, idx, base, target, sqrtw, *record) -> (r, dropped)
+    jacobian: Any  # (x, idx, base, target, sqrtw, G, *record) -> (r, T, dropped)
     sizes: set
+    # (base) -> the record's arrays (``jaxrt.trace``), which value and jacobian take after their
+    # own arguments; None where the fitted parameters move rays (they render whole)
+    trace: Any = None
 
 
 @functools.lru_cache(maxsize=32)
-def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple) -> ViewPrograms:
+def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple, once: bool = False) -> ViewPrograms:
     """The value and the Jacobian program of one view, jit-compiled (cached) and kept on disk
     between processes (:class:`jaxrt.Stored`) once the cache is on.
 
@@ -250,37 +253,57 @@ def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple) -> ViewP
     took (a cold one-eta fit's first calls: 20.2 s either way) and load from the persistent
     cache as fast; a fit that needs no value (no refraction fitted, more than one unknown)
     never compiles it. Both take the parameters as values (any start, any step, one program).
+
+    ``once`` (no fitted parameter moves a ray: :func:`jaxrt.ray_parameters`): the view's rays are
+    traced once, at the layout's base values (``trace(base) -> record``, :func:`jaxrt.trace`, every
+    parameter of the layout varied), and the value and the Jacobian only shade that record
+    (:func:`jaxrt.shade`): their programs hold no intersection and no host callback, and each
+    evaluation costs the shading alone.
     """
     scene, kw = key.scene, dict(render_kw)
+    moving = set(jaxrt.ray_parameters(scene, layout.names, kw.get("max_depth"))) if once else set()
 
-    def params_of(full):
+    def params_of(full, skip=()):
         return {name: full[o:o + math.prod(s)].reshape(s)
-                for name, o, s in zip(layout.names, layout.offsets, layout.shapes)}
+                for name, o, s in zip(layout.names, layout.offsets, layout.shapes) if name not in skip}
 
-    def residual(x, idx, base, target, sqrtw):
+    def traced(base):
+        return jaxrt.trace(scene, params_of(base), varied=layout.names, **kw)
+
+    @functools.cache
+    def record_tree():  # the record's structure (its plan), for the programs' traces alone
+        return jax.tree.structure(jax.eval_shape(traced, jax.ShapeDtypeStruct((layout.size,), jnp.result_type(float))))
+
+    def residual(x, idx, base, target, sqrtw, record):
         full = base.at[idx].set(x)
-        image, info = jaxrt.render(scene, params_of(full), return_info=True, **kw)
+        if record:
+            record = jax.tree.unflatten(record_tree(), record)
+            image, dropped = jaxrt.shade(scene, record, params_of(full, moving)), record.dropped
+        else:
+            image, info = jaxrt.render(scene, params_of(full), return_info=True, **kw)
+            dropped = info["dropped_weight"]
         r = (sqrtw * (image - target)).ravel()
-        return r, (r, info["dropped_weight"])
+        return r, (r, dropped)
 
     @jax.jit
-    def value(x, idx, base, target, sqrtw):
-        r, (_, dropped) = residual(x, idx, base, target, sqrtw)
+    def value(x, idx, base, target, sqrtw, *record):
+        r, (_, dropped) = residual(x, idx, base, target, sqrtw, record)
         return r, dropped
 
     @jax.jit
-    def jacobian(x, idx, base, target, sqrtw, G):
+    def jacobian(x, idx, base, target, sqrtw, G, *record):
         def along(t):
-            return jax.jvp(lambda x: residual(x, idx, base, target, sqrtw), (x,), (t,), has_aux=True)
+            return jax.jvp(lambda x: residual(x, idx, base, target, sqrtw, record), (x,), (t,), has_aux=True)
 
         # the primal does not depend on the tangent: computed once, as in jax.jacfwd
         r, jac, (_, dropped) = jax.vmap(along, out_axes=(None, 0, None))(G)
         return r, jac, dropped
 
     # kept on disk between processes (traced once per structure, ever) once the cache is on
-    what = repr((str(key.key[0]), key.key[1], layout, render_kw))
-    return ViewPrograms(jaxrt.Stored(value, "value", what, packages=("fitting",)),
-                        jaxrt.Stored(jacobian, "view", what, packages=("fitting",)), set())
+    what = repr((str(key.key[0]), key.key[1], layout, render_kw, once))
+    stored = lambda f, name: jaxrt.Stored(f, name, what, packages=("fitting",))
+    trace = stored(jax.jit(lambda base: tuple(jax.tree.leaves(traced(base)))), "trace") if once else None
+    return ViewPrograms(stored(value, "value"), stored(jacobian, "view"), set(), trace)
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -321,6 +344,8 @@ class Problem:
                  edge_paths: Sequence[str] = ()):
         from jaxrt import _edge
 
+        self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0,
+                       "value_calls": 0}
         self.k = len(comps)
         self.group, self.channel = groups(comps)
         g = int(self.group.max()) + 1 if self.k else 0
@@ -339,14 +364,21 @@ class Problem:
             steps = [_edge.auto_step(scene, spp, p) for p in self.edge_paths]
             for p, h in zip(self.edge_paths, steps):
                 self.steps[p] = min(self.steps.get(p, math.inf), h)
-            programs = view_programs(_SceneKey(scene), layout, kw)
+            # a fit's programs run again in other processes: no host callback (Embree) under "auto"
+            accel = jaxrt.search_route(scene, render_kw.get("accel") or "auto", cacheable=True)
+            view_kw = tuple(sorted(dict(kw, accel=accel).items()))
+            # no fitted parameter moves a ray: the rays are traced once and then only shaded
+            once = not {c.base for c in comps} & set(jaxrt.ray_parameters(scene, layout.names, render_kw.get("max_depth")))
+            programs = view_programs(_SceneKey(scene), layout, view_kw, once)
             size = padded(self.k, {a for a, _ in programs.sizes})
             gsize = tangent_count(g, {b for a, b in programs.sizes if a == size})
             idx = np.concatenate([idx, np.full(size - self.k, layout.size - 1, np.int32)])
             G = np.zeros((gsize, size))
             G[self.group, np.arange(self.k)] = 1.0
-            self.views.append((programs, (size, gsize), jnp.asarray(idx), jnp.asarray(base, dtype),
-                               jnp.asarray(t, dtype), jnp.asarray(w, dtype), jnp.asarray(G, dtype)))
+            base = jnp.asarray(base, dtype)
+            record = self._call(programs.trace, (base,), False, keep=True) if programs.trace else ()
+            self.views.append((programs, (size, gsize), jnp.asarray(idx), base,
+                               jnp.asarray(t, dtype), jnp.asarray(w, dtype), jnp.asarray(G, dtype), record))
         self.sqrtw = np.concatenate([np.asarray(w).ravel() for w in sqrtws])
         self.n = self.sqrtw.size
         self.n_used = int(np.count_nonzero(self.sqrtw))
@@ -357,15 +389,13 @@ class Problem:
         chan = np.arange(self.n) % 3
         self.column_mask = np.stack([np.ones(self.n, bool) if c is None else chan == c for c in self.channel],
                                     axis=1) if self.k else np.zeros((self.n, 0), bool)
-        self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0,
-                       "value_calls": 0}
 
-    def _call(self, program, args, value: bool):
-        """One program call, timed: its outputs as host arrays."""
+    def _call(self, program, args, value: bool, keep: bool = False):
+        """One program call, timed: its outputs as host arrays (``keep``: as they are, on the device)."""
         t0 = time.perf_counter()
         with jaxrt.CompileCounter() as counter:
             out = program(*args)
-            out = tuple(np.asarray(o) for o in out)
+            out = jax.block_until_ready(tuple(out)) if keep else tuple(np.asarray(o) for o in out)
         elapsed = time.perf_counter() - t0
         if counter.programs:  # compiled (or loaded from the persistent cache) in this call
             self.timing["first_call_s"] += elapsed
@@ -389,8 +419,8 @@ class Problem:
         rs, js, dropped = [], [], []
         row = 0
         with jax.default_device(self.device):
-            for programs, size, idx, base, t, w, G in self.views:
-                r, T, d = self._call(programs.jacobian, (self._padded(x, size[0]), idx, base, t, w, G), False)
+            for programs, size, idx, base, t, w, G, record in self.views:
+                r, T, d = self._call(programs.jacobian, (self._padded(x, size[0]), idx, base, t, w, G, *record), False)
                 # a colour channel's column is its group's tangent in that image channel
                 js.append(np.where(self.column_mask[row:row + r.size], T[self.group].T, 0.0))
                 row += r.size
@@ -405,8 +435,8 @@ class Problem:
         x = np.asarray(x, np.float64)
         rs, dropped = [], []
         with jax.default_device(self.device):
-            for programs, size, idx, base, t, w, _ in self.views:
-                r, d = self._call(programs.value, (self._padded(x, size[0]), idx, base, t, w), True)
+            for programs, size, idx, base, t, w, _, record in self.views:
+                r, d = self._call(programs.value, (self._padded(x, size[0]), idx, base, t, w, *record), True)
                 rs.append(r), dropped.append(float(d))
         return Evaluation(x, np.concatenate(rs), None, dropped)
 

@@ -265,27 +265,43 @@ def _stderr(spec, free, prods, loss, n_used, noise_sigma, warnings) -> Optional[
     return out
 
 
+def _traced(scenes, vals, opts) -> list:
+    """Each view's record (:func:`jaxrt.trace`) at the values ``vals``, every one of them varied."""
+    return [jaxrt.trace(s, vals, **opts) for s in scenes]
+
+
 @functools.lru_cache(maxsize=8)
-def _programs(keys: tuple, spec: tuple, kw: tuple):
+def _programs(keys: tuple, spec: tuple, kw: tuple, once: bool = False):
     """The compiled programs of a texture fit: ``loss``, ``seen`` and the LM ``step``, for the
     scenes ``keys`` (by content), the layout ``spec`` and the render options ``kw``. Targets,
     weights, the prior, bounds and damping are arguments: a second fit of the same scenes
-    compiles nothing."""
+    compiles nothing. ``once`` (no fitted parameter moves a ray): the views are shaded from
+    their records (``a["records"]``, each view's :func:`jaxrt.trace` arrays), no ray intersected."""
     scenes = [k.scene for k in keys]
     opts = dict(kw)
     probes = jnp.asarray(_probes(spec))
 
     batched = _batchable(scenes, opts)
 
-    def data(x, tgts, sws):
+    @functools.cache
+    def record_trees():  # the records' structures (their plans), for the programs' traces alone
+        x = jax.ShapeDtypeStruct((spec[2] + len(spec[1]),), jnp.result_type(float))
+        return [jax.tree.structure(r) for r in jax.eval_shape(lambda x: _traced(scenes, _values(spec, x), opts), x)]
+
+    def data(x, tgts, sws, records=None):
         vals = _values(spec, x)
+        if records:  # shaded from the views' records
+            recs = [jax.tree.unflatten(t, r) for t, r in zip(record_trees(), records)]
+            return jnp.concatenate([(w * (jaxrt.shade(s, rec, vals) - t)).ravel()
+                                    for s, rec, t, w in zip(scenes, recs, tgts, sws)])
         if batched:  # one vmapped render of every view: one render's program to compile, not one per view
             images = jaxrt.render_batch(scenes, vals, **opts)
             return jnp.concatenate([(w * (images[i] - t)).ravel() for i, (t, w) in enumerate(zip(tgts, sws))])
         return jnp.concatenate([(w * (jaxrt.render(s, vals, **opts) - t)).ravel() for s, t, w in zip(scenes, tgts, sws)])
 
     def residuals(x, a):
-        return jnp.concatenate([data(x, a["tgts"], a["sws"]), _prior_residuals(spec, x, a["tv"], a["sqrt_w"])])
+        return jnp.concatenate([data(x, a["tgts"], a["sws"], a.get("records")),
+                                _prior_residuals(spec, x, a["tv"], a["sqrt_w"])])
 
     loss = jax.jit(lambda x, a: 0.5 * jnp.sum(residuals(x, a) ** 2))
 
@@ -365,13 +381,20 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
     kw = tuple(sorted((k, v) for k, v in render_kw.items() if v is not None))
     dtype = jnp.result_type(float)
     keys = tuple(_SceneKey(s) for s in scenes)
-    loss_p, seen_p, step_p = _programs(keys, layout.spec, kw)
+    # no fitted parameter moves a ray (textures never do): each view is traced once, then shaded
+    moving = set().union(*(jaxrt.ray_parameters(s, paths, render_kw.get("max_depth")) for s in scenes))
+    once = not {c.base for c in comps} & moving
+    loss_p, seen_p, step_p = _programs(keys, layout.spec, kw, once)
     kind, weight = prior or ("smooth", 0.0)
     x0 = jnp.asarray(layout.x0, dtype)
     args = {"tgts": [jnp.asarray(t, dtype) for t in tgts], "sws": [jnp.asarray(w, dtype) for w in sqrtws],
             "tv": jnp.asarray(kind == "tv"), "sqrt_w": jnp.asarray(np.sqrt(weight), dtype),
             "lo": jnp.asarray(layout.lo, dtype), "hi": jnp.asarray(layout.hi, dtype)}
     timing: dict = {"compile": {}}
+    if once:
+        tc = time.perf_counter()
+        args["records"] = [tuple(jax.tree.leaves(r)) for r in _traced(scenes, layout.values(x0), dict(kw))]
+        timing["trace_s"] = time.perf_counter() - tc
     hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
 
     def record(x, loss, gnorm, step):

@@ -20,6 +20,8 @@ from ._render import parameters as parameters
 from ._render import render as render
 from ._render import render_batch as render_batch
 from ._passes import Record as Record
+from ._passes import ray_parameters as ray_parameters
+from ._passes import search_route as search_route
 from ._passes import shade as shade
 from ._passes import trace as trace
 from ._scene import COLOR_FIELDS as COLOR_FIELDS
@@ -31,5 +33,5 @@ from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "trace", "shade", "Record", "save_image", "load_image",
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "trace", "shade", "Record", "ray_parameters", "search_route", "save_image", "load_image",
            "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain"]

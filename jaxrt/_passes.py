@@ -75,6 +75,23 @@ def ray_paths(scene: Scene, plan: _integrator.Plan) -> tuple[str, ...]:
     return tuple(f"{m}.eta" for m, bends in zip(scene.materials, plan.can_refract) if bends)
 
 
+def ray_parameters(scene: Scene, varied: Sequence[str] = (), max_depth: Optional[int] = None) -> tuple[str, ...]:
+    """The parameters that move rays when ``varied`` are varied: the ``eta`` of every material that
+    refracts (``rho_t`` non-zero or varied, with ``max_depth`` above 0). A fit of parameters none of
+    which is one traces its rays once (:func:`trace`) and only shades them after."""
+    return ray_paths(scene, make_plan(scene, varied, max_depth=max_depth))
+
+
+def search_route(scene: Scene, accel: str = "auto", cacheable: bool = False) -> str:
+    """The route the patches of ``scene`` are searched by for ``accel`` (see :func:`jaxrt.render`):
+    ``"brute"``, ``"bvh"`` or ``"embree"``. ``cacheable``: a program that is run again in other
+    processes (a fit's, kept by JAX's persistent cache and ``jax.export``) never takes Embree's
+    host callback under ``"auto"``: brute force for a few patches, else the BVH."""
+    from .geometry._patch import resolve
+
+    return resolve(scene.geometry.patches, accel, cacheable=cacheable)
+
+
 def trace(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, varied: Sequence[str] = (),
           spp: Optional[int] = None, max_depth: Optional[int] = None, sampler: Optional[str] = None,
           seed: Optional[int] = None, fresnel: Optional[str] = None, branching: Optional[str] = None,

@@ -89,11 +89,12 @@ def with_texcoords(patches: Patches, uv: np.ndarray) -> Patches:
     return dataclasses.replace(patches, uv=np.asarray(uv, np.float64), dual=np.stack([a1, a2], 1))
 
 
-def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
+def resolve(patches: Optional[Patches], accel: str = "auto", cacheable: bool = False) -> str:
     """The search route for ``accel``: ``"auto"`` is Embree on CPU where ``embreex`` imports, else
-    the BVH, and brute force for few patches (``BRUTE_MAX_EMBREE``, ``BRUTE_MAX_BVH``). A forced
-    route that these patches cannot take (no BVH or key: patches made without
-    :func:`accelerate`; Embree not installed) raises ``ValueError``."""
+    the BVH, and brute force for few patches (``BRUTE_MAX_EMBREE``, ``BRUTE_MAX_BVH``);
+    ``cacheable`` (a program kept between processes, which a host callback cannot be): never
+    Embree under ``"auto"``. A forced route that these patches cannot take (no BVH or key:
+    patches made without :func:`accelerate`; Embree not installed) raises ``ValueError``."""
     if accel not in ACCEL:
         raise ValueError(f"accel must be one of {ACCEL}, got {accel!r}")
     if patches is None or accel == "brute":
@@ -101,7 +102,7 @@ def resolve(patches: Optional[Patches], accel: str = "auto") -> str:
     if accel == "auto":
         if patches.bvh is None or patches.key is None:
             return "brute"
-        embree = jax.default_backend() == "cpu" and _embree.available()
+        embree = not cacheable and jax.default_backend() == "cpu" and _embree.available()
         if patches.count <= (BRUTE_MAX_EMBREE if embree else BRUTE_MAX_BVH):
             return "brute"
         return "embree" if embree else "bvh"
