@@ -6,8 +6,8 @@ errors with identifiability warnings at the solution.
 """
 
 from ._fit import SOLVERS as SOLVERS
-from ._fit import FitResult as FitResult
-from ._fit import Iteration as Iteration
+from ._result import FitResult as FitResult
+from ._result import Iteration as Iteration
 from ._fit import fit as fit
 from ._params import Constraint as Constraint
 from ._params import FitError as FitError

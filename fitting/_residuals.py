@@ -218,6 +218,22 @@ def tangent_count(g: int, compiled=()) -> int:
     return min(fits) if fits else 1 << (max(g, 1) - 1).bit_length()
 
 
+def view_image(scene: jaxrt.Scene, params: dict, render_kw: dict, record: Optional[jaxrt.Record] = None):
+    """A view's image at ``params`` inside a fit's program, and the path weight its wavefront
+    dropped: the shading of its ``record`` (:func:`jaxrt.shade`; ``params`` move no ray) where it
+    has one, else the render. Scalar and texture fits both compute their residuals through it."""
+    if record is not None:
+        return jaxrt.shade(scene, record, params), record.dropped
+    image, info = jaxrt.render(scene, params, return_info=True, **render_kw)
+    return image, info["dropped_weight"]
+
+
+def record_structure(trace, arg: jax.ShapeDtypeStruct):
+    """The pytree structure of ``trace(arg)``'s records (their plans), found without running it:
+    a fit's programs take a record's arrays and rebuild it inside (only when they are traced)."""
+    return jax.tree.structure(jax.eval_shape(trace, arg))
+
+
 class ViewPrograms(NamedTuple):
     """The compiled programs of one view (:func:`view_programs`) and the sizes of ``(x, G)``
     the Jacobian program has been called with so far."""
@@ -270,18 +286,12 @@ def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple, once: bo
     def traced(base):
         return jaxrt.trace(scene, params_of(base), varied=layout.names, **kw)
 
-    @functools.cache
-    def record_tree():  # the record's structure (its plan), for the programs' traces alone
-        return jax.tree.structure(jax.eval_shape(traced, jax.ShapeDtypeStruct((layout.size,), jnp.result_type(float))))
+    record_tree = functools.cache(lambda: record_structure(traced, jax.ShapeDtypeStruct((layout.size,), jnp.result_type(float))))
 
     def residual(x, idx, base, target, sqrtw, record):
         full = base.at[idx].set(x)
-        if record:
-            record = jax.tree.unflatten(record_tree(), record)
-            image, dropped = jaxrt.shade(scene, record, params_of(full, moving)), record.dropped
-        else:
-            image, info = jaxrt.render(scene, params_of(full), return_info=True, **kw)
-            dropped = info["dropped_weight"]
+        record = jax.tree.unflatten(record_tree(), record) if record else None
+        image, dropped = view_image(scene, params_of(full, moving), kw, record)
         r = (sqrtw * (image - target)).ravel()
         return r, (r, dropped)
 
@@ -333,7 +343,7 @@ class Problem:
     """The residual vector over all views as a function of the components' user-unit values.
 
     ``edge_paths``: the ``eta`` paths whose derivative can be taken as the pixel's
-    (``evaluate(x, pixel=True)``), with the step of :func:`jaxrt._edge.auto_step`.
+    (``evaluate(x, pixel=True)``), with the step of :func:`jaxrt.edge_step`.
     Times every evaluation (``timing``): the first call of each program apart (it compiles, or
     loads from the persistent cache). ``timing["calls"]`` counts the renders after those (a
     Jacobian or a value each), ``value_calls`` those of the value program, ``pixel_calls`` the
@@ -342,8 +352,6 @@ class Problem:
 
     def __init__(self, scenes, comps: Sequence[Component], targets, sqrtws, render_kw: dict,
                  edge_paths: Sequence[str] = ()):
-        from jaxrt import _edge
-
         self.timing = {"first_call_s": 0.0, "compile": {}, "calls": 0, "render_s": 0.0, "pixel_calls": 0,
                        "value_calls": 0}
         self.k = len(comps)
@@ -361,7 +369,7 @@ class Problem:
         for scene, t, w in zip(scenes, targets, sqrtws):
             layout, base, idx = view_layout(scene, comps)
             spp = int(render_kw.get("spp") or scene.settings.spp)
-            steps = [_edge.auto_step(scene, spp, p) for p in self.edge_paths]
+            steps = [jaxrt.edge_step(scene, spp, p) for p in self.edge_paths]
             for p, h in zip(self.edge_paths, steps):
                 self.steps[p] = min(self.steps.get(p, math.inf), h)
             # a fit's programs run again in other processes: no host callback (Embree) under "auto"
@@ -445,7 +453,7 @@ class Problem:
         derivative: the central difference of the antialiased residual with common samples,
         ``(r(eta + h) - r(eta - h)) / (eta_+ - eta_-)``, two values per edge path (``h`` the
         difference step :attr:`steps`, at most a quarter of eta, which keeps it positive;
-        ``eta_+-`` the values rendered, in the render's precision). See :mod:`jaxrt._edge`."""
+        ``eta_+-`` the values rendered, in the render's precision), as ``jaxrt.render(edge_grad="fd")`` differentiates."""
         if ev.pixel or not self.edge_paths:
             return ev
         J = ev.J.copy()

@@ -18,7 +18,7 @@ import optimistix as optx
 import jaxrt
 
 from . import _params
-from ._fit import LANDING_CHECKS, _grad, _Run
+from ._run import LANDING_CHECKS, _grad, _Run
 from ._params import forward
 
 TAGS = frozenset()

@@ -46,11 +46,10 @@ import optimistix as optx
 from tqdm import tqdm
 
 import jaxrt
-from jaxrt._render import batch_mismatch
 
 from . import _params
 from ._params import FitError, texture_paths
-from ._residuals import _SceneKey
+from ._residuals import _SceneKey, record_structure, view_image
 
 TEXTURE_SOLVERS = ("lm", "lbfgs")
 PRIORS = ("smooth", "tv")
@@ -208,7 +207,7 @@ def _batchable(scenes, opts) -> bool:
     and only the render options it takes (no ``accel``, no ``tile``)."""
     if len(scenes) < 2 or set(opts) - set(BATCH_OPTIONS):
         return False
-    return batch_mismatch(scenes) is None
+    return jaxrt.batch_mismatch(scenes) is None
 
 
 def _stderr(spec, free, prods, loss, n_used, noise_sigma, warnings) -> Optional[np.ndarray]:
@@ -283,21 +282,19 @@ def _programs(keys: tuple, spec: tuple, kw: tuple, once: bool = False):
 
     batched = _batchable(scenes, opts)
 
-    @functools.cache
-    def record_trees():  # the records' structures (their plans), for the programs' traces alone
-        x = jax.ShapeDtypeStruct((spec[2] + len(spec[1]),), jnp.result_type(float))
-        return [jax.tree.structure(r) for r in jax.eval_shape(lambda x: _traced(scenes, _values(spec, x), opts), x)]
+    record_trees = functools.cache(lambda: record_structure(
+        lambda x: _traced(scenes, _values(spec, x), opts), jax.ShapeDtypeStruct((spec[2] + len(spec[1]),), jnp.result_type(float))))
 
     def data(x, tgts, sws, records=None):
         vals = _values(spec, x)
         if records:  # shaded from the views' records
-            recs = [jax.tree.unflatten(t, r) for t, r in zip(record_trees(), records)]
-            return jnp.concatenate([(w * (jaxrt.shade(s, rec, vals) - t)).ravel()
+            recs = jax.tree.unflatten(record_trees(), records)
+            return jnp.concatenate([(w * (view_image(s, vals, opts, rec)[0] - t)).ravel()
                                     for s, rec, t, w in zip(scenes, recs, tgts, sws)])
         if batched:  # one vmapped render of every view: one render's program to compile, not one per view
             images = jaxrt.render_batch(scenes, vals, **opts)
             return jnp.concatenate([(w * (images[i] - t)).ravel() for i, (t, w) in enumerate(zip(tgts, sws))])
-        return jnp.concatenate([(w * (jaxrt.render(s, vals, **opts) - t)).ravel() for s, t, w in zip(scenes, tgts, sws)])
+        return jnp.concatenate([(w * (view_image(s, vals, opts)[0] - t)).ravel() for s, t, w in zip(scenes, tgts, sws)])
 
     def residuals(x, a):
         return jnp.concatenate([data(x, a["tgts"], a["sws"], a.get("records")),
@@ -358,7 +355,7 @@ def _programs(keys: tuple, spec: tuple, kw: tuple, once: bool = False):
                 out[3:])
 
     # kept on disk between processes once the cache is on (a warm fit traces none of them)
-    key = repr(([(str(k.key[0]), k.key[1]) for k in keys], spec, kw))
+    key = repr(([(str(k.key[0]), k.key[1]) for k in keys], spec, kw, once))
     return tuple(jaxrt.Stored(f, name, key, packages=("fitting",))
                  for f, name in ((loss, "texels-loss"), (seen, "texels-seen"), (step, "texels-step")))
 
@@ -367,7 +364,7 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
                  atol: float, render_kw: dict, prior, callback, t0: float, warnings: list,
                  noise_sigma: Optional[float] = None):
     """The fit of :func:`fitting.fit` when a path names a texture (see the module docstring)."""
-    from ._fit import FitResult, Iteration
+    from ._result import FitResult, Iteration
 
     if solver == "auto":
         solver = "lm"
@@ -393,7 +390,7 @@ def fit_textures(scenes, tgts, sqrtws, paths, comps, *, solver: str, init, bound
     timing: dict = {"compile": {}}
     if once:
         tc = time.perf_counter()
-        args["records"] = [tuple(jax.tree.leaves(r)) for r in _traced(scenes, layout.values(x0), dict(kw))]
+        args["records"] = jax.tree.leaves(_traced(scenes, layout.values(x0), dict(kw)))
         timing["trace_s"] = time.perf_counter() - tc
     hist = {"loss": [], "grad": [], "step": [], "elapsed": [], "values": []}
 

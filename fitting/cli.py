@@ -238,9 +238,9 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import jax
 
-    from jaxrt import _cache
+    import jaxrt
 
-    _cache.enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
+    jaxrt.enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
 
     x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", not getattr(args, "x32", False))

@@ -19,6 +19,8 @@ from ._paths import parse_path as parse_path
 from ._render import parameters as parameters
 from ._render import render as render
 from ._render import render_batch as render_batch
+from ._render import batch_mismatch as batch_mismatch
+from ._edge import auto_step as edge_step
 from ._passes import Record as Record
 from ._passes import ray_parameters as ray_parameters
 from ._passes import search_route as search_route
@@ -33,5 +35,5 @@ from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 
-__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "trace", "shade", "Record", "ray_parameters", "search_route", "save_image", "load_image",
+__all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "batch_mismatch", "edge_step", "trace", "shade", "Record", "ray_parameters", "search_route", "save_image", "load_image",
            "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain"]

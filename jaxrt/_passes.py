@@ -36,14 +36,15 @@ from jaxtyping import Array, Float
 
 from . import _integrator, _materials
 from ._paths import parse_path
-from ._render import _on_device, _rows, available_memory, check_size, film, make_plan, merge
+from ._render import _auto_tile, _on_device, _rows, available_memory, check_size, film, make_plan, merge
 from ._scene import Scene
 
 
 class Record(eqx.Module):
     """The geometry of a render, traced once (:func:`trace`): what :func:`shade` needs.
 
-    ``blocks``: the levels (:class:`jaxrt._integrator.LevelRecord`, stacked by level);
+    ``blocks``: the levels (:class:`jaxrt._integrator.LevelRecord`, stacked by level, behind a
+    leading axis of tiles of ``rows`` image rows: a large image is traced a tile at a time);
     ``image``: the render at the traced values; ``dropped``: the path weight the wavefront's
     capacity dropped (at the traced values); ``fixed``: the values of the parameters that move
     rays (refracting ``eta``), as traced. ``varied``: the parameter paths the trace kept terms for
@@ -55,6 +56,7 @@ class Record(eqx.Module):
     fixed: dict
     plan: _integrator.Plan = eqx.field(static=True)
     varied: frozenset = eqx.field(static=True)
+    rows: int = eqx.field(static=True)  # rows per tile of ``blocks`` (the image's height: one tile)
 
     @property
     def nbytes(self) -> int:
@@ -65,7 +67,7 @@ class Record(eqx.Module):
     def bytes_per_sample(self) -> float:
         """Bytes of the levels per camera sample (a pixel's sample)."""
         h, w, _ = self.image.shape
-        return self.nbytes / (h * w * self.plan.spp)
+        return self.nbytes / (h * w * self.plan.spp)  # the padding of a last tile included
 
 
 def ray_paths(scene: Scene, plan: _integrator.Plan) -> tuple[str, ...]:
@@ -95,13 +97,15 @@ def search_route(scene: Scene, accel: str = "auto", cacheable: bool = False) -> 
 def trace(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, varied: Sequence[str] = (),
           spp: Optional[int] = None, max_depth: Optional[int] = None, sampler: Optional[str] = None,
           seed: Optional[int] = None, fresnel: Optional[str] = None, branching: Optional[str] = None,
-          capacity: Optional[float] = None, accel: Optional[str] = None) -> Record:
+          capacity: Optional[float] = None, accel: Optional[str] = None, tile: Optional[int] = None) -> Record:
     """Trace ``scene`` once (with ``params`` overriding its values, as in :func:`jaxrt.render`) and
     keep what shading needs: a :class:`Record` for :func:`shade`.
 
     ``varied``: parameter paths :func:`shade` may be given besides those non-zero in the scene
     (every path in ``params`` is one too); their terms are traced at any value, 0 included. The
-    render options are :func:`jaxrt.render`'s. Not differentiable (nothing of it carries a
+    render options are :func:`jaxrt.render`'s; ``tile`` rows are traced at a time (default: the
+    forward render's tiles, one for an image of up to ``AUTO_TILE_SAMPLES`` camera samples). Not
+    differentiable (nothing of it carries a
     derivative); raises ``ValueError`` before allocating where the record would not fit in the
     memory available."""
     dtype = jnp.result_type(float)
@@ -113,26 +117,34 @@ def trace(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, varied:
                      branching=branching, capacity=capacity, accel=accel, lazy=True)
     plan = dataclasses.replace(plan, forward_only=False)
     h, w = scene.camera.height, scene.camera.width
-    check_size(w, h, plan, dtype, traced=True)
+    rows = h if tile is None else max(1, min(h, int(tile)))
+    if tile is None:  # a large image is traced in tiles, as a forward render is (its levels stay in cache)
+        rows = _auto_tile(plan, w, h) or h
+    tiles = -(-h // rows)
+    check_size(w, h, plan, dtype, tile=rows, traced=True)
     merged = jax.lax.stop_gradient(merge(scene, params, dtype))
     seed = jnp.asarray(scene.settings.seed if seed is None else seed, jnp.uint32)
     dev = _on_device(scene, dtype)
-    shapes = jax.eval_shape(functools.partial(_trace_rows, plan=plan, rows=h), dev, merged, seed)
-    need = sum(int(np.prod(a.shape)) * a.dtype.itemsize for a in jax.tree.leaves(shapes[2]))
+    one = jax.eval_shape(functools.partial(_trace_rows, plan=plan, rows=rows), dev, merged, seed, 0)[2]
+    need = tiles * sum(int(np.prod(a.shape)) * a.dtype.itemsize for a in jax.tree.leaves(one))
     avail = available_memory() if need > 1 << 28 else None
     if avail is not None and need > avail:
         raise ValueError(
             f"a record of this {w}x{h} render at {plan.spp} samples per pixel and max_depth {plan.max_depth} needs "
             f"{need / 2**30:.3g} GiB ({need / (w * h * plan.spp):.0f} bytes per camera sample), more than the "
             f"{avail / 2**30:.3g} GiB available; use fewer samples per pixel, a smaller image or a lower max_depth")
-    image, dropped, blocks = _trace_rows(dev, merged, seed, plan=plan, rows=h)
+    parts = [_trace_rows(dev, merged, seed, jnp.asarray(t * rows, jnp.int32), plan=plan, rows=rows)
+             for t in range(tiles)]
+    image = jnp.concatenate([p[0] for p in parts])[:h]
+    dropped = sum(p[1] for p in parts) / tiles
+    blocks = jax.tree.map(lambda *a: jnp.stack(a), *(tuple(p[2]) for p in parts))  # a leading axis of tiles
     fixed = {p: merged[p] for p in ray_paths(scene, plan)}
-    return Record(tuple(blocks), image, dropped, fixed, plan, bases)
+    return Record(blocks, image, dropped, fixed, plan, bases, rows)
 
 
 @functools.partial(jax.jit, static_argnames=("plan", "rows"))
-def _trace_rows(scene, params, seed, plan, rows):
-    return _rows(scene, params, seed, plan, 0, rows, record=True)
+def _trace_rows(scene, params, seed, row0, plan, rows):
+    return _rows(scene, params, seed, plan, row0, rows, record=True)
 
 
 def shade(scene: Scene, record: Record, params: Optional[Mapping[str, Array]] = None) -> Float[Array, "H W 3"]:
@@ -156,12 +168,21 @@ def shade(scene: Scene, record: Record, params: Optional[Mapping[str, Array]] = 
                              f"varied=[{base!r}] to shade it")
     dtype = jnp.result_type(float)
     merged = merge(scene, {**record.fixed, **dict(params or {})}, dtype)
-    return _shade_rows(_on_device(scene, dtype), merged, record.blocks, plan=plan)
+    return _shade_rows(_on_device(scene, dtype), merged, record.blocks, plan=plan, rows=record.rows)
 
 
-@functools.partial(jax.jit, static_argnames=("plan",))
-def _shade_rows(scene, params, blocks, plan):
+@functools.partial(jax.jit, static_argnames=("plan", "rows"))
+def _shade_rows(scene, params, blocks, plan, rows):
+    """The image from the record's ``blocks`` (a leading axis of tiles of ``rows`` rows: one
+    program for all of them)."""
     cam = scene.camera
     mats = _materials.table(scene.materials, params, jnp.result_type(float), plan.textures)
-    radiance = _integrator.shade(plan, scene, mats, params, blocks, cam.width * cam.height * plan.spp)
-    return film(radiance, cam.height, cam.width, plan.spp)
+
+    def one(b):
+        radiance = _integrator.shade(plan, scene, mats, params, b, rows * cam.width * plan.spp)
+        return film(radiance, rows, cam.width, plan.spp)
+
+    tiles = jax.tree.leaves(blocks)[0].shape[0]
+    if tiles == 1:
+        return one(jax.tree.map(lambda a: a[0], blocks))
+    return jax.lax.map(one, blocks).reshape((-1, cam.width, 3))[: cam.height]

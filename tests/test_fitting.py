@@ -375,7 +375,7 @@ def test_rejected_steps_at_the_pixel_optimum_hand_over_to_plain_ad(monkeypatch):
     steps in a row, 21 s, before this rule), never where that step is still long (far from the
     optimum, the trust region is what shrinks), never after one rejection alone, and an accepted
     step starts the count again."""
-    from fitting._fit import REJECTS, _Run
+    from fitting._run import REJECTS, _Run
     from fitting._residuals import Evaluation
 
     class Stub:  # one unknown, eta, differenced with a step of 1e-3; gn: the pixel Gauss-Newton step
@@ -416,7 +416,7 @@ def test_a_loss_at_its_floor_is_stalled_one_falling_towards_zero_is_not():
     parameter by at most ``atol + rtol`` of its value. Never a rejected step, a rise, or a loss
     that still falls by more than ``rtol`` of itself however small it is (quadratic convergence
     to a matching target)."""
-    from fitting._fit import _Run
+    from fitting._run import _Run
 
     run = _Run(type("P", (), {"edge_paths": ()})(), [], None, 0.0)
     x = np.array([1.5, 0.5, 40.0])

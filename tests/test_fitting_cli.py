@@ -275,3 +275,44 @@ def test_the_command_line_imports_no_solver_library_before_it_solves():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
+
+
+def test_a_warm_fit_of_a_mesh_scene_in_a_fresh_process_compiles_nothing(tmp_path):
+    """A mesh past brute force's reach (auto's BVH in a fit, never Embree's host callback): its
+    trace, traced once, and the shading programs its fit repeats are all kept, so a second
+    ``fitting fit`` in a new process compiles nothing and traces nothing (JAX's own counters)."""
+    import subprocess
+    import sys
+
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.6)  # 320 triangles: the BVH's
+    sphere.export(tmp_path / "ball.ply")
+    doc = quad_doc([0.3, 0.4, 1])
+    doc["materials"]["floor"] = {"rho": 0.4}
+    doc["shapes"] = [{"type": "mesh", "file": "ball.ply", "material": "plastic", "smooth": True},
+                     {"type": "quad", "corner": [-2, -1.5, -0.7], "edge1": [4, 0, 0], "edge2": [0, 3, 0],
+                      "material": "floor"}]
+    (tmp_path / "mesh.json").write_text(json.dumps(doc))
+    scene = jaxrt.load_scene(tmp_path / "mesh.json")
+    assert scene.geometry.patches.count > 128 and jaxrt.search_route(scene, cacheable=True) == "bvh"
+    jaxrt.save_image(tmp_path / "mesh.exr", render(scene, TRUE))
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("JAXRT_NO_CACHE", None)
+
+    def once(name):
+        out = tmp_path / f"{name}.json"
+        r = subprocess.run([sys.executable, "-m", "fitting.cli", "fit", str(tmp_path / "mesh.json"), "--target",
+                            str(tmp_path / "mesh.exr"), "--params", PARAMS, "--init", INIT, "-q", "-o", str(out)],
+                           env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        data = json.loads(out.read_text())
+        return data["timing"]["process"], data["recovered"]
+
+    first, rec1 = once("first")
+    assert first["xla_compiles"] > 0 and first["programs_exported"] >= 2  # the trace and the Jacobian
+    second, rec2 = once("second")
+    assert second["xla_compiles"] == 0 and second["programs_exported"] == 0, second
+    assert second["programs_loaded"] == first["programs_exported"]
+    assert rec2 == rec1
+    np.testing.assert_allclose(rec2["plastic.p"], TRUE["plastic.p"], rtol=1e-6)

@@ -193,3 +193,11 @@ def test_the_record_s_size_is_stated_and_checked_before_allocating(monkeypatch):
     big = jaxrt.scene_from_dict({**DOC, "camera": {**DOC["camera"], "width": 1024, "height": 1024}}, base_dir=".")
     with pytest.raises(ValueError, match="bytes per camera sample"):
         jaxrt.trace(big, max_depth=3)
+
+
+def test_a_record_traced_in_tiles_shades_as_the_render_in_those_tiles():
+    scene = _scene()
+    record = jaxrt.trace(scene, varied=SHADING, tile=5)  # 12 rows: tiles of 5, 5 and 2 (padded)
+    assert record.rows == 5 and jax.tree.leaves(record.blocks)[0].shape[0] == 3
+    p = _moved(scene)
+    _close(jaxrt.shade(scene, record, p), jaxrt.render(scene, p, tile=5), 1e-12)
