@@ -483,9 +483,10 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
         return jax.lax.cond(j * chunk < count, live, skip, carry, j, x)
 
     (radiance, sink), (out, rec) = jax.lax.scan(step, (radiance, sink), (jnp.arange(chunks), split))
-    unchunk = lambda tree: jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n], tree)
+    unchunk = lambda tree, cut=n: jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:cut], tree)
     result = (radiance, sink) if place else (radiance, unchunk(out))
-    return (*result, unchunk(rec)) if record else result
+    # the record keeps the level's whole chunks (its shading runs in the same chunks: ``shade``)
+    return (*result, unchunk(rec, None)) if record else result
 
 
 @dataclass(frozen=True)
@@ -713,35 +714,79 @@ def shade(plan: Plan, scene, mats: Materials, params, blocks: tuple, n0: int) ->
     (:func:`_shade_level`, the same code the one-pass render runs) from its :class:`Frame`, the
     path weights carried from each level to the next through the rays' ``link``, no ray
     intersected. Equal to the render for any values of the parameters that move no ray, where the
-    trace was planned with them (``plan``)."""
+    trace was planned with them (``plan``).
+
+    The camera's level is shaded whole, in sample order (no gather, no scatter); every level
+    after it in the render's chunks, a chunk with no live ray skipped (``lax.cond``, as in
+    :func:`_chunked`): a level costs what its live rays cost, in every AD mode."""
     dtype = blocks[0].frame.n.dtype
     blank = jnp.zeros((n0,), dtype) + tangent_zero(params)
     acc = V3(blank, blank, blank)
     branches = plan.max_depth > 0 and (plan.mirror or plan.refract)
-    prev = None  # the previous level's candidate children's weights, interleaved (``Rays.link``)
+    k = max(1, int(plan.mirror) + int(plan.refract))
+    chunk = schedule(plan, n0).chunk
+
+    def interleave(ws, size):  # the children's weights as the next level's links read them
+        flat = V3(*(jnp.stack([getattr(b, c) for b in ws], axis=1).reshape(-1) for c in "xyz"))
+        return flat.map(lambda a: jnp.pad(a, (0, size * k - a.shape[0])))
+
+    # the path weights' tangents, where a parameter of the weights is differentiated (as in
+    # ``_differentiable_carry``): elsewhere they stay symbolic zeros, and no derivative of a
+    # weight is computed
+    textured = [a for t, a in zip(plan.textures, mats.textures) if t.field in ("rho_r", "rho_t")]
+    weighted = tangent_zero([mats.rho_r, mats.rho_t] + textured + ([mats.eta] if plan.uses_fresnel else []))
+
+    def camera(acc, rec: LevelRecord, children: bool):
+        rec = jax.tree.map(lambda a: a[:n0], rec)  # the camera's rays, in sample order
+        one = jnp.ones((n0,), dtype)
+        contrib, ws = _shade_level(plan, scene, mats, params, rec.frame, V3(one, one, one), rec.alive, children)
+        return acc + contrib, ws
 
     def level(acc, prev, rec: LevelRecord, children: bool):
-        w = prev.map(lambda a: a[rec.link])
-        if rec.inv is not None:
-            w = w * rec.inv
-        contrib, ws = _shade_level(plan, scene, mats, params, rec.frame, w, rec.alive, children)
-        acc = acc.map(lambda a, c: a.at[rec.sample].add(c), contrib)
-        if ws is None:
-            return acc, prev
-        return acc, V3(*(jnp.stack([getattr(b, c) for b in ws], axis=1).reshape(-1) for c in "xyz"))
+        n = rec.alive.shape[0]
+        size = n if chunk is None or n <= chunk or n % chunk else chunk
+        count = jnp.sum(rec.alive.astype(jnp.int32))
+        out = None
+        if children:
+            zero = jnp.zeros((n * k,), dtype) + weighted
+            out = V3(zero, zero, zero)
 
-    for k, block in enumerate(blocks):
-        children = branches and k < len(blocks) - 1
-        slots = block.alive.shape[1]
-        if prev is None:  # the camera's level: every link is 0, its weight 1
-            one = jnp.ones((slots * max(1, int(plan.mirror) + int(plan.refract)),), dtype)
-            prev = V3(one, one, one) + blank[0]
+        def live(carry, j):
+            acc, out = carry
+            r = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, j * size, size), rec)
+            w = prev.map(lambda a: a[r.link])
+            if r.inv is not None:
+                w = w * r.inv
+            contrib, ws = _shade_level(plan, scene, mats, params, r.frame, w, r.alive, children)
+            acc = acc.map(lambda a, c: a.at[r.sample].add(c), contrib)
+            if ws is not None:
+                out = out.map(lambda o, b: jax.lax.dynamic_update_slice_in_dim(o, b, j * size * k, 0),
+                              interleave(ws, size))
+            return acc, out
+
+        def step(carry, j):
+            return jax.lax.cond(j * size < count, live, lambda c, j: c, carry, j), None
+
+        (acc, out), _ = jax.lax.scan(step, (acc, out), jnp.arange(n // size))
+        return acc, (out if children else prev)
+
+    prev = None  # the previous level's candidate children's weights, interleaved (``Rays.link``)
+    for b, block in enumerate(blocks):
+        children = branches and b < len(blocks) - 1
+        if prev is None:  # the camera's level comes first
+            acc, ws = camera(acc, jax.tree.map(lambda a: a[0], block), children)
+            if ws is None:
+                continue
+            prev = interleave(ws, block.alive.shape[1]).map(lambda a: a + weighted)
+            block = jax.tree.map(lambda a: a[1:], block)
+            if block.alive.shape[0] == 0:
+                continue
         if block.alive.shape[0] == 1:
             acc, prev = level(acc, prev, jax.tree.map(lambda a: a[0], block), children)
             continue
 
-        def step(carry, rec):
+        def scan_step(carry, rec):
             return level(*carry, rec, children), None
 
-        (acc, prev), _ = jax.lax.scan(step, (acc, prev), block)
+        (acc, prev), _ = jax.lax.scan(scan_step, (acc, prev), block)
     return acc

@@ -203,6 +203,9 @@ def test_auto_route_and_forced_routes():
     big = jaxrt.scene_from_dict(scene_doc(trimesh.creation.icosphere(subdivisions=3)))
     assert _patch.resolve(small.geometry.patches, "auto") == "brute"  # 20 triangles + the floor
     assert _patch.resolve(big.geometry.patches, "auto") == ("embree" if EMBREE else "bvh")
+    # a program kept between processes (a fit's) never takes Embree's host callback
+    assert _patch.resolve(big.geometry.patches, "auto", cacheable=True) == "bvh"
+    assert jaxrt.search_route(big, cacheable=True) == "bvh" and jaxrt.search_route(small, cacheable=True) == "brute"
     assert _patch.resolve(None, "bvh") == "brute"  # nothing to search
     bare = Patches(*(small.geometry.patches.v0, small.geometry.patches.e1, small.geometry.patches.e2,
                      small.geometry.patches.normals, small.geometry.patches.quad, small.geometry.patches.material))

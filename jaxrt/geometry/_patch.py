@@ -31,10 +31,12 @@ from ._sphere import UNROLL
 
 BLOCK = 64  # patches tested per step of the brute-force scan
 ACCEL = ("auto", "bvh", "embree", "brute")
-# "auto" searches this many patches or fewer by brute force: measured crossovers (65536 rays,
-# float32, one core) are 16-32 patches against the Embree route and 128-256 against the BVH
-BRUTE_MAX_EMBREE = 24
-BRUTE_MAX_BVH = 128
+# "auto" searches this many patches or fewer by brute force: the crossovers of what renders and
+# fits run (forward, jvp and vjp; a glass sphere over tiles at 160x120, spp 4, max_depth 5:
+# ``python benchmarks/bench_routes.py``, docs/bench/routes.md) are 64-128 patches against the
+# Embree route (forward and jvp) and 64-128 against the BVH (128: the BVH's jvp ahead)
+BRUTE_MAX_EMBREE = 64
+BRUTE_MAX_BVH = 64
 
 
 class Patches(eqx.Module):
