@@ -91,6 +91,8 @@ class Plan:
     # the scene's textured fields (``jaxrt._texture.Texture``): looked up at the hits' texture
     # coordinates, which only a plan with textures computes
     textures: tuple = ()
+    # per material: its highlight model, "phong" or "blinn" (``_materials.highlight``); empty: all Phong
+    highlight: tuple[str, ...] = ()
 
     @property
     def uses_fresnel(self) -> bool:

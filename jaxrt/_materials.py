@@ -1,5 +1,5 @@
 """Materials: the fields of a material, their per-scene tables, the lookup at a hit, the local
-shading terms there (ambient, Lambert, Phong, with shadow rays) and the Fresnel weight of its
+shading terms there (ambient, Lambert, a Phong or Blinn highlight, with shadow rays) and the Fresnel weight of its
 child rays. The integrator (:mod:`jaxrt._integrator`) calls these. A textured colour field
 (:mod:`jaxrt._texture`) is looked up at the hits' texture coordinates in :func:`at_hits`.
 """
@@ -21,6 +21,7 @@ from .geometry import occluded
 FIELDS = ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")  # a material's fields, as the scene format names them
 COLOR_FIELDS = ("rho", "rho_s", "rho_r", "rho_t")  # the fields that are colours (3 channels)
 FRESNEL = ("none", "exact", "schlick")  # a material's Fresnel model
+HIGHLIGHT = ("phong", "blinn")  # a material's highlight model
 
 
 class Materials(NamedTuple):
@@ -99,8 +100,22 @@ def local(plan, scene, at: Materials, params, surf, n, v, eps) -> V3:
         if plan.diffuse:
             out = out + _shading.lambert(at.rho, inc.li, n, inc.l) * vis
         if plan.phong:
-            out = out + _shading.phong(at.rho_s, at.p, inc.li, n, inc.l, v) * vis
+            out = out + highlight(plan, surf.material, at, inc.li, n, inc.l, v) * vis
     return out
+
+
+def highlight(plan, m, at: Materials, li, n, l, v) -> V3:
+    """The highlight term of each hit by its material's model (``plan.highlight``, per material
+    id ``m``; an empty tuple means Phong for every material): :func:`~jaxrt._shading.phong` or
+    :func:`~jaxrt._shading.blinn`, only the models some material uses compiled in."""
+    models = plan.highlight or ("phong",)
+    if "blinn" not in models:
+        return _shading.phong(at.rho_s, at.p, li, n, l, v)
+    blinn = _shading.blinn(at.rho_s, at.p, li, n, l, v)
+    if "phong" not in models:
+        return blinn
+    mode = take(np.array([HIGHLIGHT.index(h) for h in models], np.int32), m)
+    return where(mode == HIGHLIGHT.index("blinn"), blinn, _shading.phong(at.rho_s, at.p, li, n, l, v))
 
 
 def fresnel(plan, m, cos1, eta1, eta2):

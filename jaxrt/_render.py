@@ -106,6 +106,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         forward_only=forward,  # and the levels end with the last ray
         tricks=_tricks.active(),
         textures=scene.textures,
+        highlight=scene.highlight,
     )
 
 

@@ -24,7 +24,7 @@ from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate, with_texcoords
 from .geometry._mesh import load_mesh
 
-from ._materials import COLOR_FIELDS, FRESNEL
+from ._materials import COLOR_FIELDS, FRESNEL, HIGHLIGHT
 from ._materials import FIELDS as MATERIAL_FIELDS
 SAMPLERS = ("center", "grid", "stratified", "random")
 # the texture coordinates of a patch's v0, v0 + e1, v0 + e2: a quad's (s, t), a triangle's default
@@ -106,6 +106,8 @@ class Scene(eqx.Module):
     file: Optional[str] = eqx.field(static=True, default=None)
     # the textured colour fields (their texels are the parameters ``name.field``, (H, W, 3))
     textures: tuple[Texture, ...] = eqx.field(static=True, default=())
+    # per material: its highlight model, "phong" or "blinn"
+    highlight: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -150,7 +152,7 @@ class _Loader:
             "ambient": r.color(doc.get("ambient", 0.0), "ambient"),
             "background": r.color(doc.get("background", 0.0), "background"),
         }
-        names, fresnel, textures = self.materials(doc.get("materials", {}), params)
+        names, fresnel, textures, highlight = self.materials(doc.get("materials", {}), params)
         index = {name: i for i, name in enumerate(names)}
         spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index,
                                                        {names[t.material] for t in textures})
@@ -160,7 +162,7 @@ class _Loader:
         settings = self.settings(doc.get("render", {}), pts)
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
                      epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names,
-                     fresnel=fresnel, settings=settings, file=r.file, textures=textures)
+                     fresnel=fresnel, settings=settings, file=r.file, textures=textures, highlight=highlight)
 
     def camera(self, c: Any) -> Camera:
         r = self.r
@@ -202,11 +204,13 @@ class _Loader:
             epsilon = 2e-4 * scale * norm if scale > 0 else 1e-4
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
-    def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...], tuple[Texture, ...]]:
+    def materials(self, mats: Any, params: dict):
+        """``(names, fresnel, textures, highlight)`` of the scene's materials, their parameters
+        added to ``params``."""
         r = self.r
         if not isinstance(mats, dict):
             raise r.fail("materials", "expected an object from material names to materials")
-        names, fresnel, textures = [], [], []
+        names, fresnel, textures, highlight = [], [], [], []
         for name, m in mats.items():
             if not isinstance(name, str):
                 raise r.fail("materials", f"material names must be strings, got {name!r}")
@@ -215,7 +219,7 @@ class _Loader:
             field = f"materials.{name}"
             if not name or any(ch in name for ch in ".[]"):
                 raise r.fail(field, "a material name must be non-empty and contain no '.', '[' or ']'")
-            m = r.object(m, field, MATERIAL_FIELDS + ("fresnel",))
+            m = r.object(m, field, MATERIAL_FIELDS + ("fresnel", "highlight"))
             for key in COLOR_FIELDS:
                 value = m.get(key, 0.0)
                 if isinstance(value, dict):
@@ -227,8 +231,9 @@ class _Loader:
             params[f"{name}.eta"] = np.asarray(r.number(m.get("eta", 1.0), f"{field}.eta", gt=0))
             default = "exact" if "eta" in m else "none"
             fresnel.append(r.string(m.get("fresnel", default), f"{field}.fresnel", FRESNEL))
+            highlight.append(r.string(m.get("highlight", "phong"), f"{field}.highlight", HIGHLIGHT))
             names.append(name)
-        return tuple(names), tuple(fresnel), tuple(textures)
+        return tuple(names), tuple(fresnel), tuple(textures), tuple(highlight)
 
     def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset()):
         """The shapes as arrays per kind; ``textured``: the names of the textured materials (their

@@ -112,7 +112,7 @@ _KEYS = {
     "top": {"format", "camera", "render", "background", "ambient", "materials", "shapes", "lights"},
     "camera": {"eye", "look_at", "up", "fov", "width", "height"},
     "render": {"spp", "sampler", "seed", "max_depth", "epsilon"},
-    "material": {"rho", "rho_s", "p", "rho_r", "rho_t", "eta", "fresnel"},
+    "material": {"rho", "rho_s", "p", "rho_r", "rho_t", "eta", "fresnel", "highlight"},
     "sphere": {"center", "radius"},
     "plane": {"point", "normal"},
     "quad": {"corner", "edge1", "edge2"},
@@ -327,7 +327,7 @@ def _bsdf(name, m, kind="sphere", base_dir=".", mi=None):
     eta = float(m.get("eta", 1.0))
     fresnel = m.get("fresnel", "exact" if "eta" in m else "none")
     if any(rho_s):
-        raise ValueError(f"{where}.rho_s: Phong highlights have no Mitsuba equivalent")
+        raise ValueError(f"{where}.rho_s: Phong and Blinn highlights have no Mitsuba equivalent")
     if fresnel not in ("none", "exact", "schlick"):
         raise ValueError(f"{where}.fresnel: unknown value {fresnel!r}")
     if fresnel == "schlick":
