@@ -1,0 +1,467 @@
+"""Wavefront OBJ + MTL: reading the files, mapping MTL materials to the model (the scene format's
+illum table), and writing materials back out as MTL.
+
+What is parsed here and what comes from trimesh, and why:
+
+- **OBJ** is parsed here, vectorised with NumPy (each run of consecutive ``v``, ``vt`` or ``f``
+  lines is one slice of the file, parsed by one ``np.fromstring``): ``v`` (the first three
+  numbers; a ``w`` or vertex colours after them are ignored), ``vt`` (``u [v [w]]``, ``v``
+  default 0), ``f`` in every form (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; ``vn`` indices
+  ignored), polygons fanned into ``(v0, vi, vi+1)``, ``usemtl``, ``mtllib`` (several lines, and
+  several names on one line). ``vn``, ``o``, ``g``, ``s``, ``l``, ``p`` and every other statement
+  are ignored. trimesh's OBJ loader is not used because it merges vertices and reorders faces
+  (the format keeps the file's ``v`` list as given), and its handling of negative indices has
+  an open report (trimesh#2364); here a negative index counts back from the vertices read
+  *so far*, as the OBJ specification says. Numbers are parsed to float64 (exact decimal
+  conversion, as the file gives them).
+- **MTL** is parsed here, line by line: trimesh's parser stores colours as uint8 (``Kd 0.8``
+  comes back as 204/255), keeps ``Ni``, ``Tf`` and ``illum`` only as strings, and drops a colour
+  line that carries a trailing ``# comment``.
+- **trimesh** gives the smooth shading normals (``vertex_normals`` of the whole file as one
+  mesh), as it does for ``mesh`` shapes.
+
+Errors are :class:`ObjError` (a :class:`~jaxrt.SceneError`) whose message is one line,
+``FILE:LINE: PROBLEM``; where rendering can go on, a one-line warning instead
+(``warnings.warn``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from ._errors import SceneError
+
+ILLUM_MAX = 10
+# MTL statements that set a number or a colour of the model (the others are ignored)
+_COLOURS = ("Kd", "Ks", "Ke", "Tf")
+_NUMBERS = ("Ns", "Ni", "d", "Tr")
+_MAPS = ("map_Kd", "map_Ks")
+DEFAULT_MATERIAL = {"rho": 0.8}
+
+
+class ObjError(SceneError):
+    """An OBJ or MTL file is invalid. ``str(err)`` is one line, ``FILE:LINE: PROBLEM``."""
+
+    def __init__(self, file: str, line: Optional[int], problem: str):
+        super().__init__(file, "", problem)
+        self.line = line
+        self.args = (f"{self.file}:{line}: {problem}" if line else f"{self.file}: {problem}",)
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def _warn(file: str, line: Optional[int], problem: str) -> None:
+    where = f"{file}:{line}" if line else file
+    warnings.warn(f"{where}: {problem}", stacklevel=3)
+
+
+# ---------------------------------------------------------------------------------------- OBJ
+
+
+@dataclass
+class ObjMesh:
+    """An OBJ file's geometry as given: ``v`` (V x 3, float64), ``vt`` (T x 2, or None), the
+    fanned triangles ``faces`` (F x 3, zero-based into ``v``), ``face_vt`` (F x 3 into ``vt``, -1
+    where a face has none), ``face_line`` (F, the 1-based line of each face's ``f``),
+    ``face_usemtl`` (F, an index into ``usemtl``, -1 before any), ``usemtl`` (the names of the
+    ``usemtl`` statements in file order, with their lines) and ``mtllib`` (the MTL files named,
+    in order, as paths relative to the OBJ file, with their lines)."""
+
+    path: str
+    v: np.ndarray
+    vt: Optional[np.ndarray]
+    faces: np.ndarray
+    face_vt: np.ndarray
+    face_line: np.ndarray
+    face_usemtl: np.ndarray
+    usemtl: list = field(default_factory=list)  # (name, line)
+    mtllib: list = field(default_factory=list)  # (file name, line)
+
+
+def _rest(line: bytes, keyword_len: int) -> str:
+    """The text after a statement's keyword, without a trailing ``# comment`` (a ``#`` after
+    blank space that follows the first word: names are never comments, whatever they start
+    with) and surrounding blanks."""
+    text = line[keyword_len:].decode("utf-8", "replace").strip()
+    m = re.search(r"\s#", text)
+    return text[: m.start()].rstrip() if m else text
+
+
+def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of consecutive line numbers in the sorted ``idx``: ``(first, last)`` pairs."""
+    if len(idx) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(idx) != 1)
+    firsts = np.concatenate([idx[:1], idx[cut + 1]])
+    lasts = np.concatenate([idx[cut], idx[-1:]])
+    return list(zip(firsts.tolist(), lasts.tolist()))
+
+
+def _fromstring(text: bytes, dtype) -> np.ndarray:
+    """The whitespace-separated numbers of ``text``; it stops at the first that does not parse
+    (the caller compares the count)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return np.fromstring(text, dtype=dtype, sep=" ")
+
+
+def _clean(chunk: bytes, keyword: bytes) -> bytes:
+    """A run of statement lines as numbers and blanks: comments dropped, tabs as spaces, the
+    keyword blanked (same length, so the lines stay lines)."""
+    if b"#" in chunk:
+        chunk = re.sub(rb"#[^\n]*", b"", chunk)
+    if b"\t" in chunk:
+        chunk = chunk.replace(b"\t", b" ")
+    return re.sub(rb"(?m)^" + re.escape(keyword), b" " * len(keyword), chunk) if len(keyword) > 1 \
+        else chunk.replace(keyword, b" ")
+
+
+def _floats_slow(path: str, chunk: bytes, first: int, keyword: bytes, lo: int, cols: int) -> np.ndarray:
+    """Line by line: at least ``lo`` numbers per line, the first ``cols`` kept (missing ones 0,
+    later ones checked and dropped); an error names the line of a number that does not parse or
+    of a short line."""
+    rows = []
+    for k, line in enumerate(chunk.split(b"\n")):
+        toks = line.split(b"#", 1)[0].split()[1:]
+        if len(toks) < lo:
+            raise ObjError(path, first + k + 1, f"'{keyword.decode()}' needs at least {lo} numbers, got {len(toks)}")
+        row = []
+        for tok in toks:
+            try:
+                row.append(float(tok))
+            except ValueError:
+                raise ObjError(path, first + k + 1, f"cannot parse {tok.decode('utf-8', 'replace')!r} "
+                                                   "as a number") from None
+        rows.append((row + [0.0] * cols)[:cols])
+    return np.array(rows, np.float64).reshape(-1, cols)
+
+
+def _floats(path: str, data: bytes, starts, ends, idx, keyword: bytes, cols: int, lo: int) -> np.ndarray:
+    """The first ``cols`` numbers of each ``keyword`` line (line indices ``idx``), ``lo`` at
+    least; NaN or inf is an error naming the line."""
+    parts = []
+    for first, last in _runs(idx):
+        chunk = data[starts[first]:ends[last]]
+        n = last - first + 1
+        values = _fromstring(_clean(chunk, keyword), np.float64)
+        if values.size == n * cols:
+            values = values.reshape(n, cols)
+        else:  # other counts per line (v with w or colours, vt with 1 or 3), or a bad number
+            values = _floats_slow(path, chunk, first, keyword, lo, cols)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.argwhere(bad)[0, 0])
+            raise ObjError(path, first + row + 1, f"'{keyword.decode()}' coordinates must be finite, "
+                                                  f"got {' '.join(f'{x:g}' for x in values[row])}")
+        parts.append(values)
+    return np.concatenate(parts) if parts else np.zeros((0, cols))
+
+
+def _face_tokens(path: str, chunk: bytes, first: int):
+    """A run of ``f`` lines -> (per-token vertex index, vt index or None, tokens per line), the
+    indices as written (1-based, negative relative); vectorised where every token of the run has
+    the same form, line by line otherwise."""
+    text = _clean(chunk, b"f")
+    b = np.frombuffer(text, np.uint8)
+    nl = np.flatnonzero(b == 10)
+    ch = (b != 32) & (b != 10)
+    tok_start = np.flatnonzero(ch & ~np.concatenate([[False], ch[:-1]]))
+    per_line = np.diff(np.searchsorted(tok_start, np.concatenate([[0], nl + 1, [len(b)]])))[:len(nl) + 1]
+    slash = np.flatnonzero(b == 47)
+    nt = len(tok_start)
+    if nt:
+        per_tok = np.bincount(np.searchsorted(tok_start, slash, side="right") - 1, minlength=nt)
+        k = int(per_tok[0])
+        double = text.count(b"//")
+        if np.all(per_tok == k) and k <= 2 and double in (0, nt) and (double == 0 or k == 2):
+            comps = 1 + k - (1 if double else 0)
+            nums = _fromstring(text.replace(b"//", b" ").replace(b"/", b" "), np.int64)
+            if nums.size == nt * comps:
+                nums = nums.reshape(nt, comps)
+                has_vt = comps >= 2 and not double
+                return nums[:, 0], (nums[:, 1] if has_vt else None), per_line
+    return _face_tokens_slow(path, chunk, first)
+
+
+def _face_tokens_slow(path: str, chunk: bytes, first: int):
+    vi, ti, counts = [], [], []
+    any_vt = False
+    for k, line in enumerate(chunk.split(b"\n")):
+        toks = line.split(b"#", 1)[0].split()[1:]
+        counts.append(len(toks))
+        for tok in toks:
+            parts = tok.split(b"/")
+            try:
+                vi.append(int(parts[0]))
+                has = len(parts) > 1 and parts[1] != b""
+                ti.append(int(parts[1]) if has else 0)
+                if len(parts) > 2 and parts[2] != b"":
+                    int(parts[2])
+            except ValueError:
+                raise ObjError(path, first + k + 1, f"cannot parse the face vertex "
+                                                   f"{tok.decode('utf-8', 'replace')!r} (v, v/vt, v//vn or "
+                                                   "v/vt/vn, integers)") from None
+            any_vt |= has
+    vi, ti = np.array(vi, np.int64), np.array(ti, np.int64)
+    return vi, (ti if any_vt else None), np.array(counts, np.int64)
+
+
+def _resolve(path, raw, before, total, line_of_tok, what):
+    """1-based and negative (relative to ``before``, the count read so far) indices -> 0-based;
+    0, past the ``total`` or before the first is an error naming the line. A 0 in ``raw`` for a
+    vt index means "none" and is resolved to -1 by the caller."""
+    out = np.where(raw > 0, raw - 1, before + raw)
+    bad = (raw == 0) | (out < 0) | (out >= total)
+    if bad.any():
+        j = int(np.argmax(bad))
+        r = int(raw[j])
+        if r == 0:
+            problem = f"{what} index 0 (OBJ indices start at 1)"
+        elif r > 0:
+            problem = f"{what} index {r} is past the {total} {what} entries of the file"
+        else:
+            problem = f"{what} index {r} reaches before the first {what} ({int(before[j])} read so far)"
+        raise ObjError(path, int(line_of_tok[j]), problem)
+    return out
+
+
+def _index(data: bytes):
+    """The bytes (padded with newlines) and each line's start and end offsets."""
+    buf = np.frombuffer(data + b"\n\n\n", np.uint8)
+    nl = np.flatnonzero(buf[: len(data)] == 10)
+    return buf, np.concatenate([[0], nl + 1]), np.concatenate([nl, [len(data)]])
+
+
+def read_obj(path: str) -> ObjMesh:
+    """Parse the OBJ file ``path`` (see the module docstring). Raises :class:`ObjError`."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ObjError(path, None, f"cannot read: {e.strerror or e}") from None
+    if b"\r" in data:
+        data = data.replace(b"\r", b" ")
+    if b"\\\n" in data:  # a line continued on the next (the OBJ specification's backslash)
+        data = data.replace(b"\\\n", b"  ")
+    buf, starts, ends = _index(data)
+    if np.any(((buf[starts] == 32) | (buf[starts] == 9)) & (starts < len(data))):  # statements indented
+        data = re.sub(rb"(?m)^[ \t]+", b"", data)
+        buf, starts, ends = _index(data)
+    c0, c1, c2 = buf[starts], buf[starts + 1], buf[starts + 2]
+    ws1, ws2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
+    is_v = (c0 == ord("v")) & ws1
+    is_vt = (c0 == ord("v")) & (c1 == ord("t")) & ws2
+    is_vn = (c0 == ord("v")) & (c1 == ord("n")) & ws2
+    is_f = (c0 == ord("f")) & ws1
+    other = ~(is_v | is_vt | is_vn | is_f) & (c0 != 10) & (c0 != ord("#")) & (c0 != 32) & (c0 != 9)
+    other &= starts < len(data)
+    iv, ivt, i_f = np.flatnonzero(is_v), np.flatnonzero(is_vt), np.flatnonzero(is_f)
+    starts, ends = starts.tolist(), ends.tolist()
+
+    usemtl, usemtl_at, mtllib = [], [], []
+    for i in np.flatnonzero(other).tolist():
+        line = data[starts[i]:ends[i]]
+        word = line.split(None, 1)[0] if line.strip() else b""
+        if word == b"usemtl":
+            usemtl.append((_rest(line, 6), i + 1))
+            usemtl_at.append(i)
+        elif word == b"mtllib":
+            rest = _rest(line, 6)
+            whole = os.path.join(os.path.dirname(path), rest)
+            names = [rest] if rest and os.path.isfile(whole) else rest.split()
+            mtllib += [(n, i + 1) for n in names]
+
+    v = _floats(path, data, starts, ends, iv, b"v", 3, 3)
+    vt = _floats(path, data, starts, ends, ivt, b"vt", 2, 1) if len(ivt) else None
+
+    vi_parts, ti_parts, count_parts, line_parts = [], [], [], []
+    for first, last in _runs(i_f):
+        vi, ti, counts = _face_tokens(path, data[starts[first]:ends[last]], first)
+        lines = np.arange(first, last + 1)
+        vi_parts.append(vi), count_parts.append(counts), line_parts.append(lines)
+        ti_parts.append(ti if ti is not None else np.zeros(len(vi), np.int64))
+    if not vi_parts:
+        raise ObjError(path, None, "no faces ('f' statements)")
+    vi, ti = np.concatenate(vi_parts), np.concatenate(ti_parts)
+    counts, flines = np.concatenate(count_parts), np.concatenate(line_parts)
+    short = counts < 3
+    if short.any():
+        j = int(np.argmax(short))
+        raise ObjError(path, int(flines[j]) + 1, f"a face needs at least 3 vertices, got {int(counts[j])}")
+    line_of_tok = np.repeat(flines, counts)
+    v_before = np.searchsorted(iv, line_of_tok) if (vi < 0).any() else np.zeros_like(vi)
+    vi = _resolve(path, vi, v_before, len(v), line_of_tok + 1, "vertex")
+    has_vt = ti != 0
+    if has_vt.any():
+        if vt is None:
+            j = int(np.argmax(has_vt))
+            raise ObjError(path, int(line_of_tok[j]) + 1, f"vt index {int(ti[j])} but the file has no 'vt'")
+        t_before = np.searchsorted(ivt, line_of_tok[has_vt]) if (ti < 0).any() else np.zeros(int(has_vt.sum()), np.int64)
+        resolved = np.full(len(ti), -1, np.int64)
+        resolved[has_vt] = _resolve(path, ti[has_vt], t_before, len(vt), line_of_tok[has_vt] + 1, "vt")
+        ti = resolved
+    else:
+        ti = np.full(len(ti), -1, np.int64)
+
+    # fan each polygon (v0, vi, vi+1): triangle j of a line with k tokens starting at token o
+    ntri = counts - 2
+    off = np.cumsum(counts) - counts
+    tri_line = np.repeat(np.arange(len(counts)), ntri)
+    j = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri)
+    o = off[tri_line]
+    corners = np.stack([o, o + j + 1, o + j + 2], axis=1)
+    faces, face_vt = vi[corners], ti[corners]
+    face_line = flines[tri_line] + 1
+    which = np.searchsorted(np.array(usemtl_at, np.int64), flines, side="right") - 1
+    return ObjMesh(path, v, vt, faces, face_vt, face_line, which[tri_line].astype(np.int32), usemtl, mtllib)
+
+
+# ---------------------------------------------------------------------------------------- MTL
+
+
+@dataclass
+class MtlMaterial:
+    """One ``newmtl`` of an MTL file: the statements the model uses, each ``(value, line)``
+    (colours as 3 floats, numbers as floats, ``illum`` an int, maps an absolute path)."""
+
+    name: str
+    file: str
+    line: int
+    values: dict = field(default_factory=dict)
+
+    def get(self, key, default=None):
+        return self.values[key][0] if key in self.values else default
+
+    def line_of(self, key) -> int:
+        return self.values[key][1] if key in self.values else self.line
+
+
+def _numbers(path, line_no, key, toks, count=None):
+    out = []
+    for t in toks:
+        try:
+            x = float(t)
+        except ValueError:
+            raise ObjError(path, line_no, f"{key}: cannot parse {t!r} as a number") from None
+        if not math.isfinite(x):
+            raise ObjError(path, line_no, f"{key}: must be finite, got {t}")
+        out.append(x)
+    return out
+
+
+def read_mtl(path: str) -> dict[str, MtlMaterial]:
+    """Parse the MTL file ``path``: ``{name: MtlMaterial}``, the first definition of a name
+    kept. Statements the model does not use are ignored; tabs and trailing ``# comments`` are
+    blanks. Raises :class:`ObjError` naming ``file:line``."""
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8", "replace")
+    except OSError as e:
+        raise ObjError(path, None, f"cannot read: {e.strerror or e}") from None
+    mats: dict[str, MtlMaterial] = {}
+    cur: Optional[MtlMaterial] = None
+    for no, raw in enumerate(text.replace("\r", "").split("\n"), 1):
+        stripped = raw.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        key = stripped.split(None, 1)[0]
+        if key == "newmtl":
+            name = _rest(stripped.encode(), 6)
+            if not name:
+                raise ObjError(path, no, "newmtl needs a name")
+            cur = MtlMaterial(name, path, no)
+            mats.setdefault(name, cur)
+            continue
+        toks = raw.split("#", 1)[0].split()[1:]
+        if cur is None or key not in _COLOURS + _NUMBERS + _MAPS + ("illum",):
+            continue
+        if key in _COLOURS:
+            if toks and toks[0] in ("spectral", "xyz"):
+                _warn(path, no, f"{key} {toks[0]} is not supported; the statement is ignored")
+                continue
+            if len(toks) not in (1, 3):
+                raise ObjError(path, no, f"{key}: expected 1 or 3 numbers, got {len(toks)}")
+            c = _numbers(path, no, key, toks)
+            if any(x < 0 for x in c):
+                raise ObjError(path, no, f"{key}: must be >= 0, got {' '.join(toks)}")
+            cur.values[key] = (tuple(c * 3 if len(c) == 1 else c), no)
+        elif key in _NUMBERS:
+            if not toks:
+                raise ObjError(path, no, f"{key}: expected a number")
+            x = _numbers(path, no, key, toks[-1:])[0]  # 'd -halo 0.5': the number is last
+            if key == "Ns" and not x > 0:
+                raise ObjError(path, no, f"Ns must be > 0, got {toks[-1]}")
+            if key == "Ni" and not x > 0:
+                raise ObjError(path, no, f"Ni must be > 0, got {toks[-1]}")
+            cur.values[key] = (x, no)
+        elif key == "illum":
+            if len(toks) != 1:
+                raise ObjError(path, no, f"illum: expected one integer, got {len(toks)} values")
+            try:
+                k = int(toks[0])
+            except ValueError:
+                raise ObjError(path, no, f"illum: cannot parse {toks[0]!r} as an integer") from None
+            if not 0 <= k <= ILLUM_MAX:
+                raise ObjError(path, no, f"illum must be 0 to {ILLUM_MAX}, got {k}")
+            cur.values[key] = (k, no)
+        else:  # map_Kd, map_Ks: options, then the file name (the last token)
+            if not toks:
+                raise ObjError(path, no, f"{key}: expected a file name")
+            if len(toks) > 1:
+                _warn(path, no, f"{key}: options {' '.join(toks[:-1])!r} are ignored")
+            tex = os.path.join(os.path.dirname(os.path.abspath(path)), toks[-1])
+            if not os.path.isfile(tex):
+                raise ObjError(path, no, f"{key}: texture file not found: {tex}")
+            if os.path.splitext(tex)[1].lower() not in (".png", ".exr"):
+                raise ObjError(path, no, f"{key}: unsupported texture type {os.path.splitext(tex)[1]!r} "
+                                         "(use .png or .exr)")
+            cur.values[key] = (tex, no)
+    return mats
+
+
+def material_doc(m: MtlMaterial) -> dict:
+    """An MTL material as a scene material (the scene format's illum table, exactly)."""
+    illum = m.get("illum", 2)
+    kd, ks, tf = m.get("Kd", (0.0,) * 3), m.get("Ks", (0.0,) * 3), m.get("Tf", (1.0,) * 3)
+    doc: dict = {"rho": list(kd), "highlight": "blinn", "fresnel": "exact" if illum == 7 else "none"}
+    if "map_Kd" in m.values:
+        doc["rho"] = {"texture": m.get("map_Kd"), **({"scale": list(kd)} if "Kd" in m.values else {})}
+    if illum not in (0, 1, 10):
+        doc["rho_s"] = list(ks)
+        doc["p"] = m.get("Ns", 1.0)
+        if "map_Ks" in m.values:
+            doc["rho_s"] = {"texture": m.get("map_Ks"), **({"scale": list(ks)} if "Ks" in m.values else {})}
+    if illum in (3, 4, 5, 6, 7, 8, 9):
+        doc["rho_r"] = list(ks)
+    if illum in (4, 6, 7, 9):
+        rho_t = [(1.0 - s) * t for s, t in zip(ks, tf)]
+        if any(x < 0 for x in rho_t):
+            raise ObjError(m.file, m.line_of("Ks"), f"material {m.name!r}: Ks above 1 makes rho_t = (1 - Ks) Tf "
+                                                    "negative")
+        doc["rho_t"] = rho_t
+    if illum in (6, 7):
+        doc["eta"] = m.get("Ni", 1.0)
+    return doc
+
+
+def emission(m: MtlMaterial) -> Optional[tuple]:
+    """``Ke`` where it is > 0 in any channel, else None."""
+    ke = m.get("Ke")
+    return ke if ke is not None and any(x > 0 for x in ke) else None
+
+
+def check_dissolve(m: MtlMaterial) -> None:
+    """The warning for a material with ``d < 1`` or ``Tr > 0`` (dissolve is not in the model)."""
+    d, tr = m.get("d"), m.get("Tr")
+    if (d is not None and d < 1) or (tr is not None and tr > 0):
+        key = "d" if d is not None and d < 1 else "Tr"
+        _warn(m.file, m.line_of(key), f"material {m.name!r}: {key} {m.get(key):g} (dissolve) is ignored: "
+                                      "the material renders opaque")
