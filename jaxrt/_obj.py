@@ -105,12 +105,15 @@ def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(firsts.tolist(), lasts.tolist()))
 
 
-def _fromstring(text: bytes, dtype) -> np.ndarray:
-    """The whitespace-separated numbers of ``text``; it stops at the first that does not parse
-    (the caller compares the count)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return np.fromstring(text, dtype=dtype, sep=" ")
+def _fromstring(text: bytes, dtype) -> Optional[np.ndarray]:
+    """The whitespace-separated numbers of ``text``, or None where one does not parse (the
+    caller also compares the count, and parses line by line to name the line)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return np.fromstring(text, dtype=dtype, sep=" ")
+    except ValueError:
+        return None
 
 
 def _clean(chunk: bytes, keyword: bytes) -> bytes:
@@ -152,7 +155,7 @@ def _floats(path: str, data: bytes, starts, ends, idx, keyword: bytes, cols: int
         chunk = data[starts[first]:ends[last]]
         n = last - first + 1
         values = _fromstring(_clean(chunk, keyword), np.float64)
-        if values.size == n * cols:
+        if values is not None and values.size == n * cols:
             values = values.reshape(n, cols)
         else:  # other counts per line (v with w or colours, vt with 1 or 3), or a bad number
             values = _floats_slow(path, chunk, first, keyword, lo, cols)
@@ -184,7 +187,7 @@ def _face_tokens(path: str, chunk: bytes, first: int):
         if np.all(per_tok == k) and k <= 2 and double in (0, nt) and (double == 0 or k == 2):
             comps = 1 + k - (1 if double else 0)
             nums = _fromstring(text.replace(b"//", b" ").replace(b"/", b" "), np.int64)
-            if nums.size == nt * comps:
+            if nums is not None and nums.size == nt * comps:
                 nums = nums.reshape(nt, comps)
                 has_vt = comps >= 2 and not double
                 return nums[:, 0], (nums[:, 1] if has_vt else None), per_line
@@ -257,6 +260,7 @@ def read_obj(path: str) -> ObjMesh:
         buf, starts, ends = _index(data)
     c0, c1, c2 = buf[starts], buf[starts + 1], buf[starts + 2]
     ws1, ws2 = (c1 == 32) | (c1 == 9), (c2 == 32) | (c2 == 9)
+    ws1 |= c1 == 10  # a keyword alone on its line: a statement with nothing (an error for v and f)
     is_v = (c0 == ord("v")) & ws1
     is_vt = (c0 == ord("v")) & (c1 == ord("t")) & ws2
     is_vn = (c0 == ord("v")) & (c1 == ord("n")) & ws2
@@ -465,3 +469,90 @@ def check_dissolve(m: MtlMaterial) -> None:
         key = "d" if d is not None and d < 1 else "Tr"
         _warn(m.file, m.line_of(key), f"material {m.name!r}: {key} {m.get(key):g} (dissolve) is ignored: "
                                       "the material renders opaque")
+
+
+# --------------------------------------------------------------------------- the scene's obj shape
+
+
+@dataclass
+class ObjShape:
+    """An ``obj`` shape's file with its materials resolved: ``names`` (the scene material of each
+    face's ``usemtl`` entry, ``names[-1]`` is ``"default"``: index -1) and ``mtl`` (the MTL
+    definition found for each name, for emitters and warnings; None for the scene's own)."""
+
+    mesh: ObjMesh
+    names: list
+
+    def face_names(self) -> np.ndarray:
+        """The index into ``names`` of each face."""
+        return np.where(self.mesh.face_usemtl >= 0, self.mesh.face_usemtl, len(self.names) - 1)
+
+
+def load_obj(path: str, own, defined: dict) -> ObjShape:
+    """Read the OBJ ``path`` and its ``mtllib`` files, and resolve each face's material by the
+    scene format's rules: a name in ``own`` (the scene's ``materials``) is the scene's; else
+    the first definition wins, from ``defined`` (``{name: MtlMaterial}`` of earlier ``obj``
+    shapes, to which this file's new materials are added, in order of first use), then the
+    ``mtllib`` files in order; a name defined nowhere (with a warning), and the faces before any
+    ``usemtl``, get ``"default"``. An emissive material (``Ke`` > 0, even where the scene
+    overrides it) is an error until area lights exist; ``d < 1`` or ``Tr > 0`` a warning."""
+    if not os.path.isfile(path):
+        raise ObjError(path, None, "OBJ file not found")
+    mesh = read_obj(path)
+    libs: dict[str, MtlMaterial] = {}
+    for fname, line in mesh.mtllib:
+        lib = os.path.join(os.path.dirname(path), fname)
+        if not os.path.isfile(lib):
+            raise ObjError(path, line, f"mtllib file not found: {lib}")
+        for name, m in read_mtl(lib).items():
+            libs.setdefault(name, m)
+    used = set(np.unique(mesh.face_usemtl).tolist())
+    names = []
+    for k, (name, line) in enumerate(mesh.usemtl):
+        if k not in used:  # no face follows it
+            names.append("default")
+            continue
+        m = defined.get(name) or libs.get(name)
+        if m is None and name not in own:
+            _warn(path, line, f"usemtl {name!r}: no mtllib file defines it, nor the scene; its faces get 'default'")
+            name = "default"
+        elif m is not None:
+            if emission(m) is not None:
+                raise ObjError(m.file, m.line_of("Ke"), f"emissive material {name!r}: area lights are not "
+                                                        "supported yet")
+            if name not in own and name not in defined:
+                defined[name] = m
+                check_dissolve(m)
+        names.append(name)
+    names.append("default")
+    return ObjShape(mesh, names)
+
+
+def uses_default(shape: ObjShape) -> bool:
+    """Whether any face of ``shape`` has the material ``"default"``."""
+    return "default" in {shape.names[i] for i in np.unique(shape.face_names()).tolist()}
+
+
+def zero_area(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Which faces have no area (collinear or repeated corners; edges rescaled first, so a tiny
+    face is not taken for one)."""
+    from .geometry._mesh import _rescaled
+
+    a = v[f[:, 0]]
+    n = np.cross(_rescaled(v[f[:, 1]] - a), _rescaled(v[f[:, 2]] - a))
+    return ~np.any(n != 0, axis=1)
+
+
+def warn_zero_area(mesh: ObjMesh, zero: np.ndarray) -> None:
+    """One warning for the faces of no area (kept: no ray ever hits them)."""
+    first = int(mesh.face_line[np.argmax(zero)])
+    _warn(mesh.path, first, f"{int(zero.sum())} face(s) of zero area, the first here; kept (no ray hits them)")
+
+
+def check_texcoords(mesh: ObjMesh, faces: np.ndarray, name: str) -> None:
+    """A textured material's faces (the mask ``faces``) must all have texture coordinates."""
+    lacking = faces & ~np.all(mesh.face_vt >= 0, axis=1)
+    if lacking.any():
+        line = int(mesh.face_line[np.argmax(lacking)])
+        raise ObjError(mesh.path, line, f"material {name!r} is textured, but this face has no texture "
+                                        "coordinates (vt)")

@@ -17,12 +17,13 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _obj
 from ._errors import SceneError
 from ._texture import Texture, read_texture
 from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate, with_texcoords
-from .geometry._mesh import load_mesh
+from .geometry._mesh import load_mesh, mesh_geometry
 
 from ._materials import COLOR_FIELDS, FRESNEL, HIGHLIGHT
 from ._materials import FIELDS as MATERIAL_FIELDS
@@ -152,10 +153,11 @@ class _Loader:
             "ambient": r.color(doc.get("ambient", 0.0), "ambient"),
             "background": r.color(doc.get("background", 0.0), "background"),
         }
-        names, fresnel, textures, highlight = self.materials(doc.get("materials", {}), params)
+        objs, extra = self.obj_files(doc.get("shapes", []), doc.get("materials", {}))
+        names, fresnel, textures, highlight = self.materials(doc.get("materials", {}), params, extra)
         index = {name: i for i, name in enumerate(names)}
         spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index,
-                                                       {names[t.material] for t in textures})
+                                                       {names[t.material] for t in textures}, objs)
         lights = self.lights(doc.get("lights", []), params)
         points.append(np.asarray(camera.eye)[None])
         pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
@@ -204,21 +206,45 @@ class _Loader:
             epsilon = 2e-4 * scale * norm if scale > 0 else 1e-4
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
-    def materials(self, mats: Any, params: dict):
-        """``(names, fresnel, textures, highlight)`` of the scene's materials, their parameters
-        added to ``params``."""
+    def obj_files(self, shapes: Any, mats: Any):
+        """The ``obj`` shapes' files read ahead of the materials (their MTL materials join the
+        scene's): ``({shape index: ObjShape}, [(name, material document), ...])``, the MTL
+        materials the scene does not define, in order of first use, and ``default`` where a face
+        needs it and the scene has none."""
+        r = self.r
+        if not isinstance(shapes, list):
+            return {}, []  # shapes() names the problem
+        own = {k for k in mats if isinstance(k, str) and not k.startswith("_")} if isinstance(mats, dict) else set()
+        objs, defined, default = {}, {}, False
+        for k, s in enumerate(shapes):
+            if not (isinstance(s, dict) and s.get("type") == "obj"):
+                continue
+            field = f"shapes[{k}]"
+            s = r.object(s, field, ("type", "file", "transform", "smooth", "light_samples"), required=("file",))
+            name = r.string(s["file"], f"{field}.file")
+            objs[k] = _obj.load_obj(os.path.join(self.base_dir, name), own, defined)
+            default |= _obj.uses_default(objs[k])
+        extra = [(name, _obj.material_doc(m)) for name, m in defined.items()]
+        if default and "default" not in own and "default" not in defined:
+            extra.append(("default", dict(_obj.DEFAULT_MATERIAL)))
+        return objs, extra
+
+    def materials(self, mats: Any, params: dict, extra=()):
+        """``(names, fresnel, textures, highlight)`` of the scene's materials, then of ``extra``
+        (``(name, document)`` pairs from MTL files: their names are never comments), their
+        parameters added to ``params``. A name may contain ``.`` (a parameter path's field is
+        what follows its last ``.``), not ``[`` or ``]``."""
         r = self.r
         if not isinstance(mats, dict):
             raise r.fail("materials", "expected an object from material names to materials")
         names, fresnel, textures, highlight = [], [], [], []
-        for name, m in mats.items():
+        entries = [(name, m) for name, m in mats.items() if not (isinstance(name, str) and name.startswith("_"))]
+        for name, m in entries + list(extra):
             if not isinstance(name, str):
                 raise r.fail("materials", f"material names must be strings, got {name!r}")
-            if name.startswith("_"):
-                continue
             field = f"materials.{name}"
-            if not name or any(ch in name for ch in ".[]"):
-                raise r.fail(field, "a material name must be non-empty and contain no '.', '[' or ']'")
+            if not name or any(ch in name for ch in "[]"):
+                raise r.fail(field, "a material name must be non-empty and contain no '[' or ']'")
             m = r.object(m, field, MATERIAL_FIELDS + ("fresnel", "highlight"))
             for key in COLOR_FIELDS:
                 value = m.get(key, 0.0)
@@ -235,9 +261,10 @@ class _Loader:
             names.append(name)
         return tuple(names), tuple(fresnel), tuple(textures), tuple(highlight)
 
-    def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset()):
+    def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset(), objs=None):
         """The shapes as arrays per kind; ``textured``: the names of the textured materials (their
-        shapes need texture coordinates, and the patches carry them where any exists)."""
+        shapes need texture coordinates, and the patches carry them where any exists); ``objs``:
+        the ``obj`` shapes' files, read (:meth:`obj_files`)."""
         r = self.r
         if not isinstance(shapes, list):
             raise r.fail("shapes", "expected a list of shapes")
@@ -251,6 +278,7 @@ class _Loader:
             "quad": ("corner", "edge1", "edge2"),
             "triangle": ("vertices",),
             "mesh": (),
+            "obj": (),
         }
         for k, s in enumerate(shapes):
             field = f"shapes[{k}]"
@@ -259,6 +287,9 @@ class _Loader:
             kind = r.string(s.get("type"), f"{field}.type", tuple(keys)) if "type" in s else None
             if kind is None:
                 raise r.fail(f"{field}.type", "missing required field")
+            if kind == "obj":
+                points += self._obj_patches(pat, (objs or {})[k], s, field, index, textured)
+                continue
             allowed = ("type", "material") + keys[kind]
             if kind == "mesh":
                 allowed += ("file", "vertices", "faces", "transform", "smooth", "uv")
@@ -337,6 +368,32 @@ class _Loader:
                 patches = with_texcoords(patches, np.concatenate(pat["uv"]))
             patches = accelerate(patches)  # BVH and Embree key, built once here
         return spheres, planes, patches, points
+
+    def _obj_patches(self, pat, obj, s, field, index, textured) -> list:
+        """An ``obj`` shape's faces as patches (the ``mesh`` machinery, per-face materials);
+        returns the corners of its bounding box."""
+        r = self.r
+        if "light_samples" in s:
+            n = r.integer(s["light_samples"], f"{field}.light_samples", ge=1)
+            if math.isqrt(n) ** 2 != n:
+                raise r.fail(f"{field}.light_samples", f"must be a perfect square (n*n), got {n}")
+        mesh = obj.mesh
+        v, f, normals = mesh_geometry(mesh.v, mesh.faces, s, field, r)
+        zero = _obj.zero_area(v, f)
+        if zero.any():
+            _obj.warn_zero_area(mesh, zero)
+        local = obj.face_names()
+        mat = np.array([index.get(n, -1) for n in obj.names], np.int32)[local]  # "default" only where used
+        uv = np.zeros((len(f), 3, 2))
+        for i, name in enumerate(obj.names):
+            if name in textured:
+                _obj.check_texcoords(mesh, local == i, name)
+        if mesh.vt is not None:
+            has = np.all(mesh.face_vt >= 0, axis=1)
+            uv[has] = mesh.vt[mesh.face_vt[has]]
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        self._add_patches(pat, a, b - a, c - a, normals, False, mat, uv)
+        return [v.min(0), v.max(0)]
 
     @staticmethod
     def _add_patches(pat, v0, e1, e2, normals, quad, mat, uv):

@@ -228,7 +228,7 @@ ERRORS = [
     (("render", "epsilon"), "small", "render.epsilon", "expected a number"),
     # materials
     (("materials",), [], "materials", "expected an object"),
-    (("materials", "a.b"), {}, "materials.a.b", "must be non-empty"),
+    (("materials", "a]b"), {}, "materials.a]b", "must be non-empty"),
     (("materials", "x[0]"), {}, "materials.x[0]", "must be non-empty"),
     (("materials", "floor"), 0.5, "materials.floor", "expected an object"),
     (("materials", "floor", "albedo"), 0.5, "materials.floor.albedo", "unknown field"),
@@ -367,6 +367,7 @@ MESH_CASES = [
     {"type": "mesh", "file": "garbage.ply", "material": "floor"},
     {"type": "mesh", "file": "empty.obj", "material": "floor"},
     {"type": "mesh", "file": "points.ply", "material": "floor"},
+    {"type": "obj", "file": "tet.obj", "light_samples": 5},
 ]
 
 

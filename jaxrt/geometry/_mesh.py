@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Optional
 
 import numpy as np
 
@@ -113,6 +114,18 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
         uv = r.array(s["uv"], f"{field}.uv", 2)
         if len(uv) != len(v):
             raise r.fail(f"{field}.uv", f"expected one [u, v] per vertex ({len(v)}), got {len(uv)}")
+    v, f, normals = mesh_geometry(v, f, s, field, r, f"{field}.file" if where else f"{field}.vertices")
+    return v, f, normals, uv
+
+
+def mesh_geometry(v: np.ndarray, f: np.ndarray, s: dict, field: str, r: Reader, where_v: Optional[str] = None):
+    """The shape ``s``'s ``transform`` applied to the vertices ``v`` and its shading normals
+    (``smooth``: trimesh's angle-weighted ``vertex_normals`` of the transformed mesh, else the
+    face normals; F x 3 x 3, per corner): ``(v, f, normals)``. ``where_v`` names the vertices
+    in errors (default ``FIELD.file``)."""
+    import trimesh
+
+    where_v = where_v or f"{field}.file"
     if "transform" in s:
         m = _transform(s["transform"], f"{field}.transform", r)
         with np.errstate(over="ignore", invalid="ignore"):
@@ -124,11 +137,7 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
     with np.errstate(over="ignore", invalid="ignore"):
         e1, e2 = b - a, c - a
     if not (np.all(np.isfinite(e1)) and np.all(np.isfinite(e2))):
-        where_v = f"{field}.file" if where else f"{field}.vertices"
         raise r.fail(f"{field}.transform" if "transform" in s else where_v, "the vertex coordinates overflow")
-    fn = np.cross(_rescaled(e1), _rescaled(e2))  # rescaled edges: neither underflow nor overflow
-    ln = np.linalg.norm(fn, axis=1, keepdims=True)
-    fn = np.divide(fn, ln, out=np.zeros_like(fn), where=ln > 0)
     if smooth:
         # scaled by a power of two (exact, and the normals do not depend on scale) so that
         # trimesh's cross products cannot overflow or underflow
@@ -138,5 +147,8 @@ def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
         vn = np.asarray(mesh.vertex_normals, np.float64)
         normals = vn[f]
     else:
+        fn = np.cross(_rescaled(e1), _rescaled(e2))  # rescaled edges: neither underflow nor overflow
+        ln = np.linalg.norm(fn, axis=1, keepdims=True)
+        fn = np.divide(fn, ln, out=np.zeros_like(fn), where=ln > 0)
         normals = np.repeat(fn[:, None], 3, axis=1)
-    return v, f, normals, uv
+    return v, f, normals
