@@ -556,3 +556,53 @@ def check_texcoords(mesh: ObjMesh, faces: np.ndarray, name: str) -> None:
         line = int(mesh.face_line[np.argmax(lacking)])
         raise ObjError(mesh.path, line, f"material {name!r} is textured, but this face has no texture "
                                         "coordinates (vt)")
+
+
+# --------------------------------------------------------------------------- a scene around a bare OBJ
+
+FOV = 40.0
+
+
+def scene_around(path: str, *, width: int = 320, height: int = 240, materials: bool = True,
+                 scene_dir: Optional[str] = None) -> dict:
+    """A scene document around the OBJ file ``path``: a camera on the box's ``+z`` side looking
+    down ``-z`` (``y`` up, OBJ's convention) that frames the bounding box of its vertices (the
+    sphere around the box fits the vertical field of view, 40 degrees), a point light above the
+    camera that gives an irradiance of about 1 at the box's centre (none where a material of the
+    file emits: its ``Ke`` is the light), ambient 0, and with ``materials`` its MTL materials
+    listed as scene materials (the table's values: editable, and overriding the MTL's; texture
+    paths relative to ``scene_dir``, where the document will be written, default the OBJ's
+    folder). Raises :class:`ObjError` for a bad file."""
+    path = os.path.abspath(path)
+    scene_dir = os.path.abspath(scene_dir or os.path.dirname(path))
+    defined: dict = {}
+    obj = load_obj(path, set(), defined)
+    v = obj.mesh.v[np.unique(obj.mesh.faces)]
+    lo, hi = v.min(0), v.max(0)
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo)) / 2 or 1.0
+    dist = radius / math.sin(math.radians(FOV) / 2) * max(1.0, height / width)
+    eye = centre + np.array([0.0, 0.0, dist])
+    light = eye + np.array([0.0, radius, 0.0])
+    r2 = float(np.sum((light - centre) ** 2))
+    doc: dict = {
+        "format": 1,
+        "camera": {"eye": eye.tolist(), "look_at": centre.tolist(), "up": [0, 1, 0], "fov": FOV,
+                   "width": int(width), "height": int(height)},
+        "render": {"spp": 1, "max_depth": 4},
+        "ambient": 0.0,
+        "shapes": [{"type": "obj", "file": os.path.relpath(path, scene_dir)}],
+        "lights": [] if any(emission(m) for m in defined.values())
+        else [{"type": "point", "position": light.tolist(), "power": 4 * math.pi * r2}],
+    }
+    if materials:
+        mats = {"_comment": "from the OBJ's MTL files (the illum table); an entry here overrides the MTL's, "
+                            "delete it to use the MTL's again"}
+        for name, m in defined.items():
+            mdoc = material_doc(m)
+            for key in ("rho", "rho_s"):
+                if isinstance(mdoc.get(key), dict):
+                    mdoc[key]["texture"] = os.path.relpath(mdoc[key]["texture"], scene_dir)
+            mats[name] = mdoc
+        doc["materials"] = mats
+    return doc

@@ -1,4 +1,4 @@
-"""``jaxrt render SCENE.json -o OUT.exr``."""
+"""``jaxrt render SCENE.json -o OUT.exr`` (or a bare ``ROOM.obj``), ``jaxrt scene ROOM.obj -o ROOM.json``."""
 
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ def parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     p = argparse.ArgumentParser(prog="jaxrt", description="Differentiable Whitted ray tracer in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene file to an image (.exr or .png)")
-    r.add_argument("scene", help="scene file (JSON, format 1); 'default' for the bundled scene")
+    r.add_argument("scene", help="scene file (JSON, format 1), or a bare OBJ file (a camera, a light and its "
+                                 "materials made around it, as 'jaxrt scene' writes); 'default' for the bundled scene")
     r.add_argument("-o", "--output", required=True, help="output image, .exr (linear float32) or .png (sRGB)")
     r.add_argument("--spp", type=int, help="samples per pixel (overrides the scene)")
     r.add_argument("--max-depth", type=int, help="reflection/refraction bounces (overrides the scene)")
@@ -33,6 +34,10 @@ def parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
                    help="triangle search route (default auto: Embree on CPU, the JAX BVH elsewhere)")
     r.add_argument("--tile", type=int, metavar="ROWS", help="render in tiles of this many rows (bounded memory)")
     r.add_argument("--x64", action="store_true", help="render in float64")
+    sc = sub.add_parser("scene", help="write an editable scene file (JSON) around a bare OBJ file")
+    sc.add_argument("obj", help="OBJ file (its mtllib files beside it)")
+    sc.add_argument("-o", "--output", required=True, help="the scene file to write (.json)")
+    sc.add_argument("--size", default="320x240", help="image size, WIDTHxHEIGHT (default 320x240)")
     return p, sub
 
 
@@ -53,7 +58,7 @@ def render_command(args) -> int:
 
     path = default_scene_path() if args.scene == "default" else args.scene
     try:
-        scene = jaxrt.load_scene(path)
+        scene = load(path)
     except jaxrt.SceneError as e:
         return _fail(str(e))
     out_dir = os.path.dirname(os.path.abspath(args.output))
@@ -89,6 +94,55 @@ def render_command(args) -> int:
     return 0
 
 
+def load(path: str):
+    """A scene file, or a bare OBJ file with the scene :func:`jaxrt._obj.scene_around` makes."""
+    import jaxrt
+
+    if os.path.splitext(path)[1].lower() != ".obj":
+        return jaxrt.load_scene(path)
+    from ._obj import scene_around
+
+    return jaxrt.scene_from_dict(scene_around(path, materials=False), base_dir=os.path.dirname(os.path.abspath(path)),
+                                 file=path)
+
+
+def scene_command(args) -> int:
+    import json
+    import re
+
+    import jaxrt
+    from ._obj import scene_around
+    from .io import atomic_write
+
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        if w < 1 or h < 1:
+            raise ValueError
+    except ValueError:
+        return _fail(f"--size: expected WIDTHxHEIGHT, got {args.size!r}")
+    if os.path.splitext(args.output)[1].lower() != ".json":
+        return _fail(f"{args.output}: the scene file must end in .json")
+    out_dir = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(out_dir):
+        return _fail(f"{args.output}: output folder {out_dir} does not exist")
+    try:
+        doc = scene_around(args.obj, width=w, height=h, scene_dir=out_dir)
+        jaxrt.scene_from_dict(doc, base_dir=out_dir, file=args.output)  # it loads, or nothing is written
+    except jaxrt.SceneError as e:
+        return _fail(str(e))
+    # one line per short list of numbers (points, colours)
+    text = re.sub(r"\[\s+([^\[\]{}\"]*?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]",
+                  json.dumps(doc, indent=2)) + "\n"
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    atomic_write(args.output, write)
+    print(f"wrote {args.output}: {len(doc.get('materials', {})) - 1} materials, {w}x{h}")
+    return 0
+
+
 def main(argv=None) -> int:
     """``jaxrt render``: this package's own command (the installed ``jaxrt`` command is
     ``jaxrt_tools.cli``, which adds ``bench``)."""
@@ -102,6 +156,8 @@ def run(args) -> int:
     enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
     if args.command == "render":
         return render_command(args)
+    if args.command == "scene":
+        return scene_command(args)
     return 2
 
 

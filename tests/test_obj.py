@@ -441,3 +441,65 @@ def test_obj_shape_fields(tmp_path, shape, problem):
     write(tmp_path, "a.obj", SQUARE + "f 1 2 3\n")
     with pytest.raises(jaxrt.SceneError, match=problem):
         load(tmp_path, [shape])
+
+
+# --- a bare OBJ ----------------------------------------------------------------------------------
+
+ROOM = ("mtllib a.mtl\nv -1 0 -1\nv 3 0 -1\nv 3 2 -1\nv -1 2 -1\nv -1 0 1\nv 3 0 1\n"
+        "usemtl wall\nf 1 2 3 4\nusemtl floor\nf 1 5 6 2\n")
+ROOM_MTL = "newmtl wall\nKd 0.6 0.5 0.4\nnewmtl floor\nKd 0.3\nKs 0.2\nNs 10\n"
+
+
+def _project(cam, x):
+    """The raster position of the point ``x`` (the scene format's camera)."""
+    eye, look = np.array(cam["eye"]), np.array(cam["look_at"])
+    fw = (look - eye) / np.linalg.norm(look - eye)
+    rt = np.cross(fw, cam["up"])
+    rt /= np.linalg.norm(rt)
+    tu = np.cross(rt, fw)
+    d = x - eye
+    tan = np.tan(np.radians(cam["fov"]) / 2)
+    a, b = d @ rt / (d @ fw), d @ tu / (d @ fw)
+    return ((a / (tan * cam["width"] / cam["height"]) + 1) * cam["width"] / 2, (1 - b / tan) * cam["height"] / 2)
+
+
+def test_jaxrt_scene_writes_an_editable_scene_that_frames_the_obj(tmp_path):
+    from jaxrt.cli import main
+
+    write(tmp_path, "a.mtl", ROOM_MTL)
+    write(tmp_path, "a.obj", ROOM)
+    os.mkdir(tmp_path / "out")
+    assert main(["scene", str(tmp_path / "a.obj"), "-o", str(tmp_path / "out" / "room.json"), "--size", "16x12"]) == 0
+    doc = json.loads((tmp_path / "out" / "room.json").read_text())
+    assert doc["shapes"] == [{"type": "obj", "file": os.path.join("..", "a.obj")}]
+    assert [k for k in doc["materials"] if not k.startswith("_")] == ["wall", "floor"]
+    assert doc["materials"]["floor"]["rho_s"] == [0.2] * 3 and len(doc["lights"]) == 1
+    for x in read_obj(str(tmp_path / "a.obj")).v:
+        u, v = _project(doc["camera"], x)
+        assert 0 <= u <= 16 and 0 <= v <= 12, (x, u, v)
+    from_json = np.asarray(jaxrt.render(jaxrt.load_scene(tmp_path / "out" / "room.json")))
+    bare_doc = _obj.scene_around(str(tmp_path / "a.obj"), width=16, height=12, materials=False)
+    bare = np.asarray(jaxrt.render(jaxrt.scene_from_dict(bare_doc, base_dir=tmp_path)))
+    assert from_json.max() > 0
+    np.testing.assert_allclose(from_json, bare, rtol=1e-12, atol=1e-15)
+
+
+def test_jaxrt_render_of_a_bare_obj(tmp_path):
+    from jaxrt.cli import main
+
+    write(tmp_path, "a.mtl", ROOM_MTL)
+    write(tmp_path, "a.obj", ROOM)
+    assert main(["render", str(tmp_path / "a.obj"), "-o", str(tmp_path / "a.exr")]) == 0
+    image = jaxrt.load_image(str(tmp_path / "a.exr"))
+    assert image.shape == (240, 320, 3) and image.max() > 0
+
+
+def test_jaxrt_scene_writes_nothing_for_a_bad_obj(tmp_path, capsys):
+    from jaxrt.cli import main
+
+    write(tmp_path, "a.mtl", "newmtl wall\nillum 12\n")
+    write(tmp_path, "a.obj", ROOM)
+    assert main(["scene", str(tmp_path / "a.obj"), "-o", str(tmp_path / "room.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("a.mtl:2: illum must be 0 to 10, got 12"), err
+    assert sorted(os.listdir(tmp_path)) == ["a.mtl", "a.obj"]
