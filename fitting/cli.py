@@ -215,6 +215,9 @@ def fit_command(args) -> int:
     extra = {"scenes": paths, "targets": list(args.target), "params": params}
     try:
         written = write_outputs(args.output, result, extra)
+        # the fitted scene's materials as MTL (every fit: the scene format's inverse illum table)
+        mtl = jaxrt.write_mtl(os.path.splitext(args.output)[0] + ".mtl", scenes, result.recovered)
+        written += [f for f in mtl if f not in written]
     except OSError as e:
         return _fail(f"cannot write the results: {e}")
     print("wrote " + ", ".join(written))

@@ -606,3 +606,141 @@ def scene_around(path: str, *, width: int = 320, height: int = 240, materials: b
             mats[name] = mdoc
         doc["materials"] = mats
     return doc
+
+
+# --------------------------------------------------------------------------- MTL out
+
+
+def _num(x) -> str:
+    return repr(float(x))
+
+
+def _rgb(c) -> str:
+    return " ".join(_num(x) for x in np.broadcast_to(np.asarray(c, np.float64), (3,)))
+
+
+def _values(scene, params) -> dict:
+    """The scene's parameters (host arrays, float64) with ``params`` applied (full paths or
+    single channels, as :func:`jaxrt.render` takes them)."""
+    from ._paths import parse_path
+
+    out = {k: np.array(v, np.float64) for k, v in scene.params.items()}
+    for path, value in (params or {}).items():
+        base, ch = parse_path(path, scene.params)
+        value = np.asarray(value, np.float64)
+        if ch is None:
+            out[base] = np.broadcast_to(value, np.shape(out[base])).copy()
+        else:
+            out[base][ch] = value
+    return out
+
+
+def _file_name(text: str) -> str:
+    return re.sub(r"[^\w.+-]", "_", text)
+
+
+def material_mtl(name: str, f: dict, fresnel: str, highlight: str, textures: dict) -> tuple[list[str], dict]:
+    """One material as MTL lines (``newmtl`` first) through the inverse of the illum table, and
+    the textures to write (``{field: (file name, texels)}``). ``f``: the fields' values
+    (colours (3,), a textured field its texels (H, W, 3)); ``textures``: ``{field: (scale,
+    file name)}`` of the textured fields. What the table cannot express goes in ``# lost:``
+    comments: the nearest ``illum`` is written."""
+    lost, lines, out_tex = [], [], {}
+    is_tex = lambda k: k in textures
+    has = lambda k: is_tex(k) or bool(np.any(f[k] != 0))
+    s, r, t = has("rho_s"), has("rho_r"), has("rho_t")
+    eta, p = float(f["eta"]), float(f["p"])
+    if not (r or t):
+        illum = 2 if (s or p != 1) else 1
+    elif fresnel != "none":
+        illum = 7  # a Fresnel mirror without transmission: illum 7 with Tf 0
+    else:
+        illum = 3 if not t else (6 if eta != 1 else 4)
+    if fresnel == "schlick" and illum == 7:
+        lost.append("fresnel 'schlick' (illum 7 is the exact Fresnel)")
+    for k in ("rho_r", "rho_t"):
+        if is_tex(k):
+            lost.append(f"the {k} texture (MTL has no map for it; its mean is written)")
+    colour = {k: (f[k].reshape(-1, 3).mean(0) if is_tex(k) else f[k]) for k in ("rho", "rho_s", "rho_r", "rho_t")}
+    if "rho" in textures:
+        scale, file = textures["rho"]
+        lines += [f"Kd {_rgb(scale)}", f"map_Kd {file}"]
+        out_tex["rho"] = (file, f["rho"])
+    else:
+        lines.append(f"Kd {_rgb(f['rho'])}")
+    ks = colour["rho_r"] if illum >= 3 else colour["rho_s"]
+    if illum >= 2:
+        if is_tex("rho_s"):
+            scale, file = textures["rho_s"]
+            if illum >= 3 and not np.array_equal(np.asarray(scale), ks):
+                lost.append(f"rho_s scale {_rgb(scale)} (illum {illum} ties Ks to rho_r {_rgb(ks)})")
+            lines += [f"Ks {_rgb(ks if illum >= 3 else scale)}", f"map_Ks {file}"]
+            out_tex["rho_s"] = (file, f["rho_s"])
+        else:
+            if illum >= 3 and not np.array_equal(colour["rho_s"], ks):
+                lost.append(f"rho_s {_rgb(colour['rho_s'])} (illum {illum} has rho_s = Ks = rho_r {_rgb(ks)})")
+            lines.append(f"Ks {_rgb(ks)}")
+        lines.append(f"Ns {_num(p)}")
+        if highlight == "phong" and s:
+            lost.append("the Phong highlight max(0, v.r)^p (MTL's is Blinn's max(0, n.h)^Ns)")
+    elif s:  # unreachable: a highlight gives illum 2 or more
+        lost.append("rho_s")
+    if illum in (4, 6, 7):
+        rho_t, one = np.asarray(colour["rho_t"], np.float64), 1.0 - np.asarray(ks, np.float64)
+        tf = np.divide(rho_t, one, out=np.ones(3), where=one != 0)
+        if np.any((one == 0) & (rho_t != 0)):
+            lost.append(f"rho_t {_rgb(rho_t)} (with Ks = 1, (1 - Ks) Tf transmits nothing)")
+        tf = np.where((one == 0) & (rho_t == 0), 0.0, tf)
+        lines.append(f"Tf {_rgb(tf)}")
+    if illum in (6, 7):
+        lines.append(f"Ni {_num(eta)}")
+    elif eta != 1:
+        lost.append(f"eta {_num(eta)} (only illum 6 and 7 refract with Ni)")
+    lines.append(f"illum {illum}")
+    head = [f"newmtl {name}"] + [f"# lost: {x}" for x in lost]
+    return head + lines, out_tex
+
+
+def write_mtl(path, scene, params=None) -> list[str]:
+    """Write the materials of ``scene`` (or of several scenes: each name once, the first
+    scene's first) as the MTL file ``path``, ``params`` applied (paths as :func:`jaxrt.render`
+    takes them: fitted values, say), through the inverse of the scene format's illum table:
+    ``Kd = rho``, ``Ks = rho_s`` (``rho_r`` from illum 3 on), ``Ns = p``, ``Ni = eta``,
+    ``Tf = rho_t / (1 - Ks)``, ``illum`` from the terms present; a textured ``rho`` or
+    ``rho_s`` as ``map_Kd``/``map_Ks`` naming an EXR of its texels written beside the MTL
+    (``STEM.NAME.FIELD.exr``), its scale as ``Kd``/``Ks``; what the table cannot express (a
+    mirror whose ``rho_r`` differs from ``rho_s``, a Phong highlight, Schlick's Fresnel, ...)
+    with the nearest ``illum`` and a ``# lost:`` comment. The file reads back (as an ``obj``
+    shape's MTL) to the same materials to 1e-6 relative where nothing is lost. The MTL is
+    written whole or not at all (a temporary file, then renamed). Returns the files written."""
+    from .io import atomic_write, save_image
+
+    path = os.fspath(path)
+    scenes = scene if isinstance(scene, (list, tuple)) else [scene]
+    stem = os.path.splitext(os.path.basename(path))[0]
+    folder = os.path.dirname(os.path.abspath(path))
+    blocks, images, seen = [], [], set()
+    for sc in scenes:
+        values = _values(sc, params)
+        highlight = sc.highlight or ("phong",) * len(sc.materials)
+        for i, name in enumerate(sc.materials):
+            if name in seen:
+                continue
+            seen.add(name)
+            tex = {t.field: (t.scale, _file_name(f"{stem}.{name}.{t.field}.exr")) for t in sc.textures if t.material == i}
+            fields = {k: values[f"{name}.{k}"] for k in ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")}
+            lines, out = material_mtl(name, fields, sc.fresnel[i], highlight[i], tex)
+            blocks.append("\n".join(lines))
+            images += [(os.path.join(folder, file), texels) for file, texels in out.values()]
+    text = "# jaxrt materials: the scene format's illum table, inverted\n\n" + "\n\n".join(blocks) + "\n"
+    written = []
+    for file, texels in images:
+        save_image(file, np.asarray(texels, np.float32))  # atomic
+        written.append(file)
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+
+    atomic_write(path, write)
+    return written + [path]

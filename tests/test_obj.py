@@ -503,3 +503,176 @@ def test_jaxrt_scene_writes_nothing_for_a_bad_obj(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].endswith("a.mtl:2: illum must be 0 to 10, got 12"), err
     assert sorted(os.listdir(tmp_path)) == ["a.mtl", "a.obj"]
+
+
+# --- MTL out -------------------------------------------------------------------------------------
+
+ROUND_TRIP_MTL = """\
+newmtl matte0
+Kd 0.5 0.25 0.125
+illum 0
+newmtl matte1
+Kd 0.1 0.2 0.3
+Ns 7
+illum 1
+newmtl glow10
+Kd 0.3
+illum 10
+newmtl Material.001
+Kd 0.64 0.64 0.64
+Ks 0.5 0.4 0.3
+Ns 96.078431
+illum 2
+newmtl chrome
+Kd 0.01
+Ks 0.9 0.8 0.7
+Ns 200
+illum 3
+newmtl mirror5
+Ks 0.6
+Ns 5
+illum 5
+newmtl mirror8
+Ks 0.3 0.2 0.1
+illum 8
+newmtl glass4
+Ks 0.1 0.05 0.2
+Tf 0.9 0.8 0.7
+illum 4
+newmtl glass9
+Ks 0.04
+Tf 1
+illum 9
+newmtl water6
+Ks 0.2
+Tf 0.95 0.97 0.99
+Ni 1.33
+Ns 30
+illum 6
+newmtl glass7
+Kd 0.02
+Ks 0.04 0.05 0.06
+Tf 0.9
+Ni 1.5
+illum 7
+newmtl wood
+Kd 0.5 0.75 1
+map_Kd wood.exr
+Ks 0.2
+map_Ks spec.exr
+Ns 12
+illum 2
+newmtl nokd
+map_Kd wood.exr
+"""
+
+
+def _round_trip_files(tmp_path):
+    jaxrt.save_image(str(tmp_path / "wood.exr"), np.random.default_rng(0).random((3, 4, 3)).astype(np.float32))
+    jaxrt.save_image(str(tmp_path / "spec.exr"), np.random.default_rng(1).random((2, 2, 3)).astype(np.float32))
+    write(tmp_path, "a.mtl", ROUND_TRIP_MTL)
+    names = [line.split()[1] for line in ROUND_TRIP_MTL.splitlines() if line.startswith("newmtl")]
+    body = "".join(f"usemtl {n}\nf 1/1 2/2 3/3\n" for n in names)
+    write(tmp_path, "a.obj", "mtllib a.mtl\n" + SQUARE + UVS + body)
+    return names
+
+
+def _same_materials(a, b, rtol=1e-6):
+    assert a.materials == b.materials and a.fresnel == b.fresnel and a.highlight == b.highlight
+    assert [(t.material, t.field, t.scale) for t in a.textures] == [(t.material, t.field, t.scale) for t in b.textures]
+    pa, pb = jaxrt.parameters(a), jaxrt.parameters(b)
+    for name in a.materials:
+        for field in ("rho", "rho_s", "p", "rho_r", "rho_t", "eta"):
+            np.testing.assert_allclose(pb[f"{name}.{field}"], pa[f"{name}.{field}"], rtol=rtol, atol=0,
+                                       err_msg=f"{name}.{field}")
+
+
+def test_mtl_to_scene_to_mtl_reads_back_to_the_same_materials(tmp_path):
+    names = _round_trip_files(tmp_path)
+    first = load(tmp_path)
+    assert first.materials == tuple(names)
+    os.mkdir(tmp_path / "out")
+    written = jaxrt.write_mtl(tmp_path / "out" / "a.mtl", first)
+    text = (tmp_path / "out" / "a.mtl").read_text()
+    assert "# lost" not in text, text
+    assert "map_Kd a.wood.rho.exr" in text and "map_Ks a.wood.rho_s.exr" in text
+    assert sorted(os.path.basename(f) for f in written) == ["a.mtl", "a.nokd.rho.exr", "a.wood.rho.exr",
+                                                            "a.wood.rho_s.exr"]
+    os.replace(tmp_path / "a.obj", tmp_path / "out" / "a.obj")
+    second = load(tmp_path / "out")
+    _same_materials(first, second)
+    again = jaxrt.write_mtl(tmp_path / "out" / "b.mtl", second)
+    assert len(again) == 4  # and the text is the same, up to the texture names
+    assert (tmp_path / "out" / "b.mtl").read_text() == text.replace("a.wood", "b.wood").replace("a.nokd", "b.nokd")
+
+
+def test_write_mtl_applies_params_and_says_what_is_lost(tmp_path):
+    doc = scene_doc([{"type": "quad", "corner": [0, 0, 0], "edge1": [1, 0, 0], "edge2": [0, 1, 0], "material": m}
+                     for m in ("plastic", "mirror", "glass", "schlick")],
+                    {"plastic": {"rho": 0.5, "rho_s": 0.3, "p": 20},
+                     "mirror": {"rho_r": 0.9},
+                     "glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5},
+                     "schlick": {"rho_r": 1, "eta": 1.4, "fresnel": "schlick"}})
+    s = jaxrt.scene_from_dict(doc)
+    jaxrt.write_mtl(tmp_path / "x.mtl", s, {"plastic.rho[1]": 0.25, "plastic.p": 33.0})
+    mats = read_mtl(str(tmp_path / "x.mtl"))
+    text = (tmp_path / "x.mtl").read_text()
+    assert mats["plastic"].get("Kd") == (0.5, 0.25, 0.5) and mats["plastic"].get("Ns") == 33.0
+    assert mats["plastic"].get("illum") == 2
+    assert "# lost: the Phong highlight" in text
+    assert mats["mirror"].get("illum") == 3 and "# lost: rho_s 0.0 0.0 0.0 (illum 3 has rho_s = Ks = rho_r" in text
+    assert mats["glass"].get("illum") == 7 and mats["glass"].get("Ni") == 1.5
+    assert "# lost: rho_t 1.0 1.0 1.0 (with Ks = 1" in text
+    assert mats["schlick"].get("illum") == 7 and mats["schlick"].get("Tf") == (0.0, 0.0, 0.0)
+    assert "# lost: fresnel 'schlick'" in text
+
+
+def test_write_mtl_is_whole_or_not_at_all(tmp_path, monkeypatch):
+    write(tmp_path, "a.obj", SQUARE + "f 1 2 3\n")
+    s = load(tmp_path)
+    (tmp_path / "x.mtl").write_text("old\n")
+
+    def fail(tmp, *a, **k):
+        raise OSError("disk full")
+
+    import builtins
+    real_open = builtins.open
+
+    def broken_open(file, mode="r", *a, **k):
+        f = real_open(file, mode, *a, **k)
+        if "w" in mode and os.path.basename(str(file)).startswith(".tmp-"):
+            f.write = fail
+        return f
+
+    monkeypatch.setattr(builtins, "open", broken_open)
+    with pytest.raises(OSError, match="disk full"):
+        jaxrt.write_mtl(tmp_path / "x.mtl", s)
+    monkeypatch.undo()
+    assert (tmp_path / "x.mtl").read_text() == "old\n"
+    assert sorted(os.listdir(tmp_path)) == ["a.obj", "x.mtl"]
+
+
+def test_a_fits_result_mtl_reads_back_to_the_fitted_values(tmp_path):
+    from fitting.cli import main
+
+    write(tmp_path, "a.mtl", "newmtl Material.001\nKd 0.6 0.4 0.2\nKs 0.3\nNs 20\nillum 2\n"
+                             "newmtl wall\nKd 0.5\nillum 1\n")
+    write(tmp_path, "a.obj", "mtllib a.mtl\n" + SQUARE + "v 0 0 1\nv 0 1 1\nusemtl Material.001\nf 1 2 3 4\n"
+                                              "usemtl wall\nf 1 4 6 5\n")
+    doc = scene_doc([{"type": "obj", "file": "a.obj"}], render={"spp": 1, "max_depth": 0},
+                    camera={"eye": [1.5, 0.5, 2.5], "look_at": [0.3, 0.5, 0], "up": [0, 1, 0], "fov": 50,
+                            "width": 16, "height": 12})
+    (tmp_path / "room.json").write_text(json.dumps(doc))
+    scene = jaxrt.load_scene(tmp_path / "room.json")
+    jaxrt.save_image(str(tmp_path / "target.exr"), np.asarray(jaxrt.render(scene)))
+    code = main(["fit", str(tmp_path / "room.json"), "--target", str(tmp_path / "target.exr"), "--params",
+                 "Material.001.rho,wall.rho", "--init", "Material.001.rho=[0.3,0.3,0.3],wall.rho=0.2", "--quiet",
+                 "-o", str(tmp_path / "fit.json")])
+    assert code == 0
+    recovered = json.loads((tmp_path / "fit.json").read_text())["recovered"]
+    np.testing.assert_allclose(recovered["Material.001.rho"], [0.6, 0.4, 0.2], rtol=1e-6)
+    mats = read_mtl(str(tmp_path / "fit.mtl"))
+    for name in ("Material.001", "wall"):
+        np.testing.assert_allclose(mats[name].get("Kd"), recovered[f"{name}.rho"], rtol=1e-6)
+    assert mats["Material.001"].get("Ks") == (0.3, 0.3, 0.3) and mats["Material.001"].get("Ns") == 20.0
+    assert "# lost" not in (tmp_path / "fit.mtl").read_text()
