@@ -567,8 +567,8 @@ def scene_around(path: str, *, width: int = 320, height: int = 240, materials: b
                  scene_dir: Optional[str] = None) -> dict:
     """A scene document around the OBJ file ``path``: a camera on the box's ``+z`` side looking
     down ``-z`` (``y`` up, OBJ's convention) that frames the bounding box of its vertices (the
-    sphere around the box fits the vertical field of view, 40 degrees), a point light above the
-    camera that gives an irradiance of about 1 at the box's centre (none where a material of the
+    nearest eye on the box's axis that sees all eight corners in a 40 degree vertical field of
+    view, moved back 5%), a point light above the camera that gives an irradiance of about 1 at the box's centre (none where a material of the
     file emits: its ``Ke`` is the light), ambient 0, and with ``materials`` its MTL materials
     listed as scene materials (the table's values: editable, and overriding the MTL's; texture
     paths relative to ``scene_dir``, where the document will be written, default the OBJ's
@@ -581,8 +581,13 @@ def scene_around(path: str, *, width: int = 320, height: int = 240, materials: b
     lo, hi = v.min(0), v.max(0)
     centre = (lo + hi) / 2
     radius = float(np.linalg.norm(hi - lo)) / 2 or 1.0
-    dist = radius / math.sin(math.radians(FOV) / 2) * max(1.0, height / width)
-    eye = centre + np.array([0.0, 0.0, dist])
+    # the nearest eye on the axis through the centre that sees every corner of the box, plus 5%
+    tan_v = math.tan(math.radians(FOV) / 2)
+    tan_h = tan_v * width / height
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    reach = np.maximum(np.abs(corners[:, 0] - centre[0]) / tan_h, np.abs(corners[:, 1] - centre[1]) / tan_v)
+    dist = 1.05 * float(np.max(corners[:, 2] + reach)) - 0.05 * float(hi[2]) - float(centre[2])
+    eye = centre + np.array([0.0, 0.0, max(dist, radius * 1e-3)])
     light = eye + np.array([0.0, radius, 0.0])
     r2 = float(np.sum((light - centre) ** 2))
     doc: dict = {

@@ -676,3 +676,63 @@ def test_a_fits_result_mtl_reads_back_to_the_fitted_values(tmp_path):
         np.testing.assert_allclose(mats[name].get("Kd"), recovered[f"{name}.rho"], rtol=1e-6)
     assert mats["Material.001"].get("Ks") == (0.3, 0.3, 0.3) and mats["Material.001"].get("Ns") == 20.0
     assert "# lost" not in (tmp_path / "fit.mtl").read_text()
+
+
+# --- real data: the original Cornell box (public domain; tests/data/cornell_box/README.md) -------
+
+CORNELL = os.path.join(os.path.dirname(__file__), "data", "cornell_box")
+CORNELL_NAMES = ("floor", "ceiling", "backWall", "rightWall", "leftWall", "shortBox", "tallBox")
+
+
+def cornell_without_light(folder):
+    """The box's OBJ without its light object (an emitter), beside a copy of its MTL."""
+    with open(os.path.join(CORNELL, "CornellBox-Original.obj"), newline="") as f:
+        text = f.read()
+    write(folder, "box.obj", text[: text.index("## Object light")])
+    with open(os.path.join(CORNELL, "CornellBox-Original.mtl"), newline="") as f:
+        write(folder, "CornellBox-Original.mtl", f.read())
+    return os.path.join(folder, "box.obj")
+
+
+def test_the_cornell_box_reads_as_the_obj_specification_says():
+    m = read_obj(os.path.join(CORNELL, "CornellBox-Original.obj"))
+    assert len(m.v) == 72 and len(m.faces) == 36 and m.vt is None
+    assert [n for n, _ in m.usemtl] == ["floor", "ceiling", "backWall", "rightWall", "leftWall", "shortBox",
+                                        "shortBox", "tallBox", "tallBox", "light"]
+    np.testing.assert_array_equal(m.v[0], [-1.01, 0.0, 0.99])
+    # the short box's 'f -12 -11 -10 -9' counts back from the 44 vertices read so far: its right face
+    bottom = m.faces[m.face_line == 107]
+    np.testing.assert_array_equal(bottom, [[32, 33, 34], [32, 34, 35]])
+    np.testing.assert_array_equal(m.faces[m.face_line == 93], bottom)
+
+
+def test_the_cornell_box_mtl_as_found():
+    mats = read_mtl(os.path.join(CORNELL, "CornellBox-Original.mtl"))  # CRLF, indents, '# Red' comments
+    assert list(mats) == ["leftWall", "rightWall", "floor", "ceiling", "backWall", "shortBox", "tallBox", "light"]
+    assert mats["leftWall"].get("Kd") == (0.63, 0.065, 0.05) and mats["rightWall"].get("Kd") == (0.14, 0.45, 0.091)
+    assert mats["leftWall"].get("Ni") == 1.5 and mats["floor"].get("illum") == 2
+    assert mats["light"].get("Ke") == (17.0, 12.0, 4.0) and _obj.emission(mats["floor"]) is None
+
+
+def test_the_cornell_box_light_is_refused_by_name():
+    doc = scene_doc([{"type": "obj", "file": "CornellBox-Original.obj"}])
+    with pytest.raises(jaxrt.SceneError, match=r"CornellBox-Original\.mtl:88: emissive material 'light': area "
+                                               r"lights are not supported yet$"):
+        jaxrt.scene_from_dict(doc, base_dir=CORNELL)
+
+
+def test_the_cornell_box_without_its_light_renders_red_left_and_green_right(tmp_path):
+    path = cornell_without_light(tmp_path)
+    doc = _obj.scene_around(path, width=16, height=12, materials=False)
+    doc["lights"] = [{"type": "point", "position": [0, 1.9, 0], "power": 30}]
+    s = jaxrt.scene_from_dict(doc, base_dir=tmp_path)
+    assert s.materials == CORNELL_NAMES
+    np.testing.assert_array_equal(jaxrt.parameters(s)["shortBox.rho"], [0.725, 0.71, 0.68])
+    image = np.asarray(jaxrt.render(s))
+    left, right = image[4, 3], image[4, 12]  # the walls, seen through the open front
+    assert left[0] > 2 * left[1] and right[1] > 2 * right[0], (left, right)
+    out = tmp_path / "out.mtl"
+    jaxrt.write_mtl(out, s)
+    back = read_mtl(str(out))
+    for name in CORNELL_NAMES:
+        assert back[name].get("Kd") == read_mtl(os.path.join(CORNELL, "CornellBox-Original.mtl"))[name].get("Kd")
