@@ -4,8 +4,9 @@ This module converts the JSON dict of a scene into a Mitsuba 3 scene dict and re
 it so that Mitsuba estimates the *same* quantity as our Whitted-style renderer, for the
 subset of the format that Mitsuba can express.  Anything outside that subset raises
 ``ValueError`` naming the offending field.  The module is independent of the renderer (it
-imports nothing from ``jaxrt`` but the atomic file write of ``jaxrt.io``) and imports Mitsuba
-lazily, inside functions.
+imports nothing from ``jaxrt`` but the atomic file write of ``jaxrt.io`` and, for ``obj``
+shapes, the OBJ + MTL reader ``jaxrt._obj``, host code that tests/test_obj.py checks on its
+own) and imports Mitsuba lazily, inside functions.
 
 Mappings (each checked against closed forms or ray casts, see
 ``tests/test_mitsuba_bridge.py``):
@@ -46,6 +47,14 @@ Lights
     ``L_i = power / (4 pi r^2)``).  directional: Mitsuba's ``direction`` is the way
     light travels, ours points toward the light, so it is negated; ``irradiance`` as
     is.  background -> ``constant`` emitter with ``radiance = background``.
+OBJ + MTL
+    An ``obj`` shape (flat shading only) becomes one inline ``mesh`` shape per material of its
+    faces (:func:`expand_obj`): the faces' corners as its vertices (nothing merged, the
+    ``vt`` per corner as its ``uv``), the shape's ``transform``; its MTL materials join the
+    document's ``materials`` through the scene format's illum table and name rules, so they
+    translate like any material (Lambert ``Kd`` as ``diffuse``; a highlight, Phong or Blinn,
+    has no Mitsuba equivalent). An emitter (``Ke``) is an error, as it is for ours until area
+    lights exist.
 Shapes
     sphere -> ``sphere`` (outward normals, no ``flip_normals``); quad -> ``rectangle``
     whose ``to_world`` has columns ``(edge1/2, edge2/2, n, centre)``, so ``[-1, 1]^2``
@@ -534,6 +543,53 @@ def _emitter(light, where):
             "irradiance": _spectrum(_rgb(light["irradiance"], f"{where}.irradiance"))}
 
 
+# ----------------------------------------------------------------------------- OBJ + MTL
+
+
+def expand_obj(doc, base_dir="."):
+    """``doc`` with each ``obj`` shape replaced by inline ``mesh`` shapes, one per material of
+    its faces, and the MTL materials it uses added to ``materials`` (the scene format's rules:
+    the document's own first, then the first definition; ``default`` where a face needs it).
+    A document without ``obj`` shapes comes back as it is."""
+    shapes = doc.get("shapes", [])
+    if not any(isinstance(s, dict) and s.get("type") == "obj" for s in shapes):
+        return doc
+    from jaxrt import _obj
+
+    mats = dict(doc.get("materials", {}))
+    own = {k for k in mats if not k.startswith("_")}
+    defined, out = {}, []
+    for i, s in enumerate(shapes):
+        if s.get("type") != "obj":
+            out.append(s)
+            continue
+        where = f"shapes[{i}]"
+        _check_keys(s, {"type", "file", "transform", "smooth", "light_samples"}, where)
+        if s.get("smooth"):
+            raise ValueError(f"{where}.smooth: smooth obj shapes are not translated (their normals are the "
+                             "whole file's)")
+        obj = _obj.load_obj(os.path.join(base_dir, s["file"]), own, defined)
+        mesh, which = obj.mesh, obj.face_names()
+        for k in np.unique(which).tolist():
+            faces = mesh.faces[which == k]
+            m = {"type": "mesh", "vertices": mesh.v[faces].reshape(-1, 3).tolist(),
+                 "faces": np.arange(3 * len(faces)).reshape(-1, 3).tolist(), "material": obj.names[k]}
+            vt = mesh.face_vt[which == k]
+            if mesh.vt is not None and np.all(vt >= 0):
+                m["uv"] = mesh.vt[vt].reshape(-1, 2).tolist()
+            if "transform" in s:
+                m["transform"] = s["transform"]
+            out.append(m)
+            if obj.names[k] == "default" and "default" not in own and "default" not in defined:
+                mats["default"] = dict(_obj.DEFAULT_MATERIAL)
+    for name, m in defined.items():
+        mats[name] = _obj.material_doc(m)
+        for key in ("rho", "rho_s"):  # texture paths are absolute: they resolve against any base_dir
+            if isinstance(mats[name].get(key), dict):
+                mats[name][key] = dict(mats[name][key])
+    return dict(doc, shapes=out, materials=mats)
+
+
 # ----------------------------------------------------------------------------- public API
 
 
@@ -588,6 +644,7 @@ def to_mitsuba(doc, *, base_dir=".", integrator=None, max_depth=None, spp=None, 
     would light them; :func:`passes` splits that case).
     """
     mi = _mitsuba(variant)
+    doc = expand_obj(doc, base_dir)
     _check_doc(doc)
     integrator, depth = _resolve_integrator(doc, integrator, max_depth)
     diffuse = any(_is_diffuse(m) for _, m in _used_materials(doc))
@@ -635,6 +692,7 @@ def passes(doc, **kwargs) -> list:
     passes are skipped when no shape is diffuse (they would be black).  Keyword
     arguments as for :func:`to_mitsuba`; the integrator is resolved once, on ``doc``.
     """
+    doc = expand_obj(doc, kwargs.get("base_dir", "."))
     _check_doc(doc)
     kwargs["integrator"], depth = _resolve_integrator(doc, kwargs.get("integrator"),
                                                       kwargs.get("max_depth"))

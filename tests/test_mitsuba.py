@@ -370,3 +370,43 @@ def test_textured_quad_sphere_and_mesh(tmp_path, record_property, kind):
     assert s["texture_pixels"] > 0.8 * s["shape_pixels"] > 0.1 * s["pixels"]  # the texture is what it shows
     assert s["over_1e-3"] <= 0.01 * s["pixels"]
     assert s["rms"] < 2e-5
+
+
+# ----------------------------------------------------------------------------- (7) an OBJ + MTL scene
+
+
+def test_the_cornell_box_obj_with_its_lambert_materials(tmp_path, record_property):
+    """The original Cornell box (tests/data/cornell_box) as an ``obj`` shape, its MTL's Lambert
+    materials (``Kd``; the light object, an emitter, left out until area lights exist) under a
+    point light below the ceiling: direct light at depth 0, ambient 0. The bridge expands the
+    ``obj`` shape into one mesh per material (``jaxrt_tools.mitsuba.expand_obj``). Tolerances
+    as for the diffuse scene above: float32 against float64 away from the shadow edges of the
+    two boxes; a pixel whose shadow ray grazes an edge may differ by more."""
+    from jaxrt import _obj
+
+    folder = os.path.join(os.path.dirname(__file__), "data", "cornell_box")
+    for name in ("CornellBox-Original.obj", "CornellBox-Original.mtl"):
+        with open(os.path.join(folder, name), newline="") as f:
+            text = f.read()
+        with open(tmp_path / name, "w", newline="") as f:
+            f.write(text[: text.index("## Object light")] if name.endswith(".obj") else text)
+    path = str(tmp_path / "CornellBox-Original.obj")
+    doc = _obj.scene_around(path, width=64, height=48, materials=False)
+    doc["lights"] = [{"type": "point", "position": [0.05, 1.85, 0.1], "power": [30, 28, 26]}]
+    doc["render"] = {"spp": 1, "sampler": "center", "max_depth": 0}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=str(tmp_path))
+    p = b.max(-1)
+    dark = p == 0
+    lit = np.zeros_like(dark)
+    lit[1:] |= p[:-1] > 0
+    lit[:-1] |= p[1:] > 0
+    lit[:, 1:] |= p[:, :-1] > 0
+    lit[:, :-1] |= p[:, 1:] > 0
+    boundary = dark & lit
+    s = stats(a, b)
+    s["boundary_pixels"] = int(boundary.sum())
+    s["max_off_boundary"] = stats(a, b, ~boundary)["max"]
+    report(record_property, "cornell_obj", s)
+    assert a.max() > 0.1 and a[20, 12, 0] > 2 * a[20, 12, 1]  # lit; the left wall is red
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["max_off_boundary"] < 1e-4 * max(1.0, float(a.max()))

@@ -304,3 +304,29 @@ def test_inexpressible_scenes_raise(change, field):
     doc.update(change)
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
         jm.to_mitsuba(doc)
+
+
+# ----------------------------------------------------------------------------- obj shapes
+
+
+def test_an_obj_shape_becomes_one_mesh_per_material(tmp_path):
+    (tmp_path / "a.mtl").write_text("newmtl red\nKd 1 0 0\nnewmtl shiny\nKd 0.1\nKs 0.5\nNs 9\n")
+    (tmp_path / "a.obj").write_text("mtllib a.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 1\n"
+                                    "f 1 2 3\nusemtl red\nf 1/1 3/2 4/1\nf 1/1 2/1 3/2\n")
+    doc = {"camera": CAM, "materials": {"shiny": {"rho": 0.3}},
+           "shapes": [{"type": "obj", "file": "a.obj", "transform": {"scale": 2}}], "lights": []}
+    out = jm.expand_obj(doc, str(tmp_path))
+    assert [s["material"] for s in out["shapes"]] == ["red", "default"]
+    red = out["shapes"][0]
+    assert red["faces"] == [[0, 1, 2], [3, 4, 5]] and red["transform"] == {"scale": 2}
+    np.testing.assert_array_equal(red["vertices"], [[0, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0], [1, 0, 0], [1, 1, 0]])
+    np.testing.assert_array_equal(red["uv"], [[0, 0], [1, 1], [0, 0], [0, 0], [0, 0], [1, 1]])
+    assert "uv" not in out["shapes"][1]
+    assert out["materials"]["red"]["rho"] == [1, 0, 0] and out["materials"]["default"] == {"rho": 0.8}
+    assert out["materials"]["shiny"] == {"rho": 0.3}  # the document's own entry wins
+    assert jm.expand_obj(out, str(tmp_path)) is out  # nothing left to expand
+    with pytest.raises(ValueError, match=r"shapes\[0\]\.smooth"):
+        jm.expand_obj(dict(doc, shapes=[{"type": "obj", "file": "a.obj", "smooth": True}]), str(tmp_path))
+    (tmp_path / "a.mtl").write_text("newmtl red\nKe 1 1 1\n")
+    with pytest.raises(ValueError, match=r"a\.mtl:2: emissive material 'red'"):
+        jm.expand_obj(doc, str(tmp_path))
