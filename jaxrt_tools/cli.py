@@ -1,4 +1,4 @@
-"""The installed ``jaxrt`` command: ``jaxrt render`` (from :mod:`jaxrt.cli`) and ``jaxrt bench``
+"""The installed ``jaxrt`` command: ``jaxrt render`` and ``jaxrt scene`` (from :mod:`jaxrt.cli`) and ``jaxrt bench``
 (:mod:`jaxrt_tools.bench`, which fits with :mod:`fitting` and compares with Mitsuba 3)."""
 
 from __future__ import annotations
