@@ -1,6 +1,9 @@
 """Load time of a 1M-triangle OBJ: jaxrt's reader (``jaxrt._obj.read_obj``, and the whole ``obj``
 shape through the scene loader) against trimesh's own ``trimesh.load(path)`` of the same file.
 
+With ``--scene``, also the whole scene load (``jaxrt.scene_from_dict``: parse, patches, BVH,
+Embree key) of the file as an ``obj`` shape and as a ``mesh`` shape (trimesh's reader).
+
 Writes the OBJ files (a 501 x 1001 vertex grid, 1,000,000 triangles; one with faces ``v``, one
 with ``v/vt``, one of quads ``v/vt/vn`` fanned to the same triangles) to a temporary folder,
 then times each reader in interleaved rounds (each round runs every reader once, in turn, so
@@ -55,8 +58,8 @@ def write_objs(folder: str) -> dict[str, str]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--scene", action="store_true", help="also time the whole obj shape through jaxrt.scene_from_dict "
-                                                         "(BVH and Embree key included)")
+    ap.add_argument("--scene", action="store_true", help="also time the whole scene load of the file as an obj shape "
+                                                         "and as a mesh shape (BVH and Embree key included)")
     args = ap.parse_args()
     import trimesh
 
@@ -67,12 +70,15 @@ def main():
         paths = write_objs(folder)
         readers = {"trimesh.load": lambda p: trimesh.load(p), "jaxrt read_obj": read_obj}
         if args.scene:
-            def scene(p):
-                doc = {"camera": {"eye": [0.5, 2, 2], "look_at": [0.5, 0, 0.5], "up": [0, 1, 0], "fov": 40,
-                                  "width": 16, "height": 12},
-                       "shapes": [{"type": "obj", "file": p}], "lights": []}
-                return jaxrt.scene_from_dict(doc)
-            readers["jaxrt scene (obj shape)"] = scene
+            def scene(shape):
+                def load(p):
+                    doc = {"camera": {"eye": [0.5, 2, 2], "look_at": [0.5, 0, 0.5], "up": [0, 1, 0], "fov": 40,
+                                      "width": 16, "height": 12},
+                           "materials": {"m": {"rho": 0.5}}, "shapes": [dict(shape, file=p)], "lights": []}
+                    return jaxrt.scene_from_dict(doc)
+                return load
+            readers["jaxrt scene, obj shape"] = scene({"type": "obj"})
+            readers["jaxrt scene, mesh shape (trimesh)"] = scene({"type": "mesh", "material": "m"})
         times = {(f, r): [] for f in paths for r in readers}
         for name, path in paths.items():  # a warm-up of each (imports, the page cache)
             for fn in readers.values():
