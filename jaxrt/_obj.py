@@ -123,8 +123,7 @@ def _clean(chunk: bytes, keyword: bytes) -> bytes:
         chunk = re.sub(rb"#[^\n]*", b"", chunk)
     if b"\t" in chunk:
         chunk = chunk.replace(b"\t", b" ")
-    return re.sub(rb"(?m)^" + re.escape(keyword), b" " * len(keyword), chunk) if len(keyword) > 1 \
-        else chunk.replace(keyword, b" ")
+    return chunk.replace(keyword, b" " * len(keyword))  # no number of such a line holds its keyword
 
 
 def _floats_slow(path: str, chunk: bytes, first: int, keyword: bytes, lo: int, cols: int) -> np.ndarray:
@@ -348,7 +347,7 @@ class MtlMaterial:
         return self.values[key][1] if key in self.values else self.line
 
 
-def _numbers(path, line_no, key, toks, count=None):
+def _numbers(path, line_no, key, toks):
     out = []
     for t in toks:
         try:
@@ -549,13 +548,14 @@ def warn_zero_area(mesh: ObjMesh, zero: np.ndarray) -> None:
     _warn(mesh.path, first, f"{int(zero.sum())} face(s) of zero area, the first here; kept (no ray hits them)")
 
 
-def check_texcoords(mesh: ObjMesh, faces: np.ndarray, name: str) -> None:
-    """A textured material's faces (the mask ``faces``) must all have texture coordinates."""
-    lacking = faces & ~np.all(mesh.face_vt >= 0, axis=1)
+def check_texcoords(mesh: ObjMesh, textured: np.ndarray, names: list, which: np.ndarray) -> None:
+    """The faces of textured materials (the mask ``textured``; ``names[which]`` their material)
+    must all have texture coordinates."""
+    lacking = textured & ~np.all(mesh.face_vt >= 0, axis=1)
     if lacking.any():
-        line = int(mesh.face_line[np.argmax(lacking)])
-        raise ObjError(mesh.path, line, f"material {name!r} is textured, but this face has no texture "
-                                        "coordinates (vt)")
+        j = int(np.argmax(lacking))
+        raise ObjError(mesh.path, int(mesh.face_line[j]), f"material {names[which[j]]!r} is textured, but this "
+                                                          "face has no texture coordinates (vt)")
 
 
 # --------------------------------------------------------------------------- a scene around a bare OBJ

@@ -385,9 +385,9 @@ class _Loader:
         local = obj.face_names()
         mat = np.array([index.get(n, -1) for n in obj.names], np.int32)[local]  # "default" only where used
         uv = np.zeros((len(f), 3, 2))
-        for i, name in enumerate(obj.names):
-            if name in textured:
-                _obj.check_texcoords(mesh, local == i, name)
+        is_textured = np.array([n in textured for n in obj.names])[local]
+        if is_textured.any():
+            _obj.check_texcoords(mesh, is_textured, obj.names, local)
         if mesh.vt is not None:
             has = np.all(mesh.face_vt >= 0, axis=1)
             uv[has] = mesh.vt[mesh.face_vt[has]]
