@@ -9,11 +9,12 @@ What is parsed here and what comes from trimesh, and why:
   default 0), ``f`` in every form (``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; ``vn`` indices
   ignored), polygons fanned into ``(v0, vi, vi+1)``, ``usemtl``, ``mtllib`` (several lines, and
   several names on one line). ``vn``, ``o``, ``g``, ``s``, ``l``, ``p`` and every other statement
-  are ignored. trimesh's OBJ loader is not used because it merges vertices and reorders faces
-  (the format keeps the file's ``v`` list as given), and its handling of negative indices has
-  an open report (trimesh#2364); here a negative index counts back from the vertices read
-  *so far*, as the OBJ specification says. Numbers are parsed to float64 (exact decimal
-  conversion, as the file gives them).
+  are ignored. trimesh's OBJ loader is not used because it merges vertices and groups the
+  faces by material (the format keeps the file's ``v`` list and faces as given), and its
+  handling of negative indices has an open report (trimesh#2364); here a negative index counts
+  back from the vertices read *so far*, as the OBJ specification says. Numbers are parsed to
+  float64 (exact decimal conversion, as the file gives them). A line continued with a
+  backslash is joined to the next (the line numbers after it then count one less).
 - **MTL** is parsed here, line by line: trimesh's parser stores colours as uint8 (``Kd 0.8``
   comes back as 204/255), keeps ``Ni``, ``Tf`` and ``illum`` only as strings, and drops a colour
   line that carries a trailing ``# comment``.
