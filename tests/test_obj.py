@@ -736,3 +736,30 @@ def test_the_cornell_box_without_its_light_renders_red_left_and_green_right(tmp_
     back = read_mtl(str(out))
     for name in CORNELL_NAMES:
         assert back[name].get("Kd") == read_mtl(os.path.join(CORNELL, "CornellBox-Original.mtl"))[name].get("Kd")
+
+
+def test_the_same_tiny_files_through_trimesh_lose_what_ours_keeps(tmp_path):
+    """The module docstring's reasons for parsing OBJ and MTL here, shown on tiny files: where
+    trimesh (the installed version) gets them right, the test says so by skipping."""
+    import trimesh
+    from trimesh.exchange.obj import parse_mtl
+
+    write(tmp_path, "n.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 5 0 0\nv 6 0 0\nv 5 1 0\nf -3 -2 -1\n")
+    mtl = "newmtl a\nKd 0.123456789 0.5 0.3 # a comment\nNi 1.45\nillum 7\nTf 0.9 0.8 0.7\n"
+    write(tmp_path, "m.mtl", mtl)
+    ours_v = read_obj(str(tmp_path / "n.obj")).v[read_obj(str(tmp_path / "n.obj")).faces]
+    np.testing.assert_array_equal(ours_v[0], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    ours_m = read_mtl(str(tmp_path / "m.mtl"))["a"]
+    assert ours_m.get("Kd") == (0.123456789, 0.5, 0.3) and ours_m.get("Ni") == 1.45 and ours_m.get("illum") == 7
+    theirs = trimesh.load(str(tmp_path / "n.obj"), process=False, force="mesh", maintain_order=True)
+    lost = []
+    if not np.array_equal(theirs.vertices[theirs.faces][0], ours_v[0]):
+        lost.append("negative indices")
+    d = parse_mtl(mtl)["a"]
+    if "diffuse" not in d and "kd" not in d:
+        lost.append("a colour line with a comment")
+    if not isinstance(d.get("ni"), float):
+        lost.append("Ni as a number")
+    if not lost:
+        pytest.skip("this trimesh reads these files right: the module docstring's reasons are stale")
+    print(f"trimesh {trimesh.__version__} loses: {', '.join(lost)}")
