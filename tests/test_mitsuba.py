@@ -410,3 +410,30 @@ def test_the_cornell_box_obj_with_its_lambert_materials(tmp_path, record_propert
     assert a.max() > 0.1 and a[20, 12, 0] > 2 * a[20, 12, 1]  # lit; the left wall is red
     assert s["over_1e-3"] <= 0.01 * s["pixels"]
     assert s["max_off_boundary"] < 1e-4 * max(1.0, float(a.max()))
+
+
+def test_a_textured_obj_quad_from_map_kd(tmp_path, record_property):
+    """An OBJ quad (one polygon, fanned into two faces) with ``vt`` and an MTL material
+    ``map_Kd`` (random EXR texels, ``Kd`` as the scale), under a point and a directional light:
+    the bridge's per-corner ``uv`` against our patches' texture coordinates. Tolerances of the
+    textured scenes above."""
+    from jaxrt.io import save_image
+
+    save_image(tmp_path / "t.exr", np.random.default_rng(3).uniform(0.05, 0.95, (6, 8, 3)))
+    (tmp_path / "a.mtl").write_text("newmtl wood\nKd 1 0.9 0.8\nmap_Kd t.exr\nillum 1\n")
+    (tmp_path / "a.obj").write_text("mtllib a.mtl\nv -1.5 -0.55 -0.5\nv 0.5 -0.55 -0.5\nv 0.5 0.85 -0.5\n"
+                                    "v -1.5 0.85 -0.5\nvt 0 0\nvt 2 0\nvt 2 1.5\nvt 0 1.5\nusemtl wood\n"
+                                    "f 1/1 2/2 3/3 4/4\n")
+    doc = {"camera": {"eye": [0.2, 0.9, 2.2], "look_at": [0, 0.4, 0], "up": [0, 1, 0], "fov": 45,
+                      "width": 48, "height": 36},
+           "render": {"spp": 1, "sampler": "center", "max_depth": 0},
+           "shapes": [{"type": "obj", "file": "a.obj"}],
+           "lights": [{"type": "point", "position": [1.5, 3, 2.5], "power": 600},
+                      {"type": "directional", "direction": [-1, 2, 1.5], "irradiance": 0.8}]}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=str(tmp_path))
+    s = stats(a, b)
+    s["shape_pixels"] = int((b.max(-1) > 0).sum())
+    report(record_property, "texture_obj", s)
+    assert s["shape_pixels"] > 0.1 * s["pixels"]
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["rms"] < 2e-5
