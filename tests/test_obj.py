@@ -763,3 +763,20 @@ def test_the_same_tiny_files_through_trimesh_lose_what_ours_keeps(tmp_path):
     if not lost:
         pytest.skip("this trimesh reads these files right: the module docstring's reasons are stale")
     print(f"trimesh {trimesh.__version__} loses: {', '.join(lost)}")
+
+
+def test_jaxrt_scene_lists_textures_relative_to_the_scene_file(tmp_path):
+    from jaxrt.cli import main
+
+    os.mkdir(tmp_path / "model")
+    jaxrt.save_image(str(tmp_path / "model" / "wood.exr"), np.full((2, 2, 3), 0.5, np.float32))
+    write(tmp_path / "model", "a.mtl", "newmtl wood\nKd 0.5\nmap_Kd wood.exr\n")
+    write(tmp_path / "model", "a.obj", "mtllib a.mtl\n" + SQUARE + UVS + "usemtl wood\nf 1/1 2/2 3/3 4/4\n")
+    assert main(["scene", str(tmp_path / "model" / "a.obj"), "-o", str(tmp_path / "room.json"), "--size", "8x12"]) == 0
+    doc = json.loads((tmp_path / "room.json").read_text())
+    assert doc["materials"]["wood"]["rho"] == {"texture": os.path.join("model", "wood.exr"), "scale": [0.5] * 3}
+    for x in read_obj(str(tmp_path / "model" / "a.obj")).v:  # a portrait image frames it too
+        u, v = _project(doc["camera"], x)
+        assert 0 <= u <= 8 and 0 <= v <= 12, (x, u, v)
+    s = jaxrt.load_scene(tmp_path / "room.json")
+    assert jaxrt.parameters(s)["wood.rho"].shape == (2, 2, 3)
