@@ -371,7 +371,7 @@ class _Loader:
 
     def _obj_patches(self, pat, obj, s, field, index, textured) -> list:
         """An ``obj`` shape's faces as patches (the ``mesh`` machinery, per-face materials);
-        returns the corners of its bounding box."""
+        returns the corners of the bounding box of the vertices its faces use."""
         r = self.r
         if "light_samples" in s:
             n = r.integer(s["light_samples"], f"{field}.light_samples", ge=1)
@@ -393,7 +393,8 @@ class _Loader:
             uv[has] = mesh.vt[mesh.face_vt[has]]
         a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
         self._add_patches(pat, a, b - a, c - a, normals, False, mat, uv)
-        return [v.min(0), v.max(0)]
+        used = v[np.unique(f)]  # the scene's size counts the vertices faces use
+        return [used.min(0), used.max(0)]
 
     @staticmethod
     def _add_patches(pat, v0, e1, e2, normals, quad, mat, uv):

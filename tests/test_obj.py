@@ -780,3 +780,11 @@ def test_jaxrt_scene_lists_textures_relative_to_the_scene_file(tmp_path):
         assert 0 <= u <= 8 and 0 <= v <= 12, (x, u, v)
     s = jaxrt.load_scene(tmp_path / "room.json")
     assert jaxrt.parameters(s)["wood.rho"].shape == (2, 2, 3)
+
+
+def test_the_default_epsilon_counts_only_the_vertices_faces_use(tmp_path):
+    write(tmp_path, "a.obj", SQUARE + "v 1000 1000 1000\nf 1 2 3\n")
+    got = float(load(tmp_path).epsilon)
+    eye = np.array([0.5, 0.5, 3])
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], eye])
+    np.testing.assert_allclose(got, 1e-4 * np.linalg.norm(pts.max(0) - pts.min(0)), rtol=1e-12)
