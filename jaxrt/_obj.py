@@ -14,7 +14,7 @@ What is parsed here and what comes from trimesh, and why:
   handling of negative indices has an open report (trimesh#2364); here a negative index counts
   back from the vertices read *so far*, as the OBJ specification says. Numbers are parsed to
   float64 (exact decimal conversion, as the file gives them). A line continued with a
-  backslash is joined to the next (the line numbers after it then count one less).
+  backslash is joined to the next (errors in it name its first line).
 - **MTL** is parsed here, line by line: trimesh's parser stores colours as uint8 (``Kd 0.8``
   comes back as 204/255), keeps ``Ni``, ``Tf`` and ``illum`` only as strings, and drops a colour
   line that carries a trailing ``# comment``.
@@ -147,17 +147,32 @@ def _floats_slow(path: str, chunk: bytes, first: int, keyword: bytes, lo: int, c
     return np.array(rows, np.float64).reshape(-1, cols)
 
 
+def _tokens(text: bytes):
+    """The start offset of each blank-separated token of ``text`` (blanks: spaces and newlines)
+    and the number of tokens on each of its lines."""
+    b = np.frombuffer(text, np.uint8)
+    nl = np.flatnonzero(b == 10)
+    ch = (b != 32) & (b != 10)
+    start = np.flatnonzero(ch & ~np.concatenate([[False], ch[:-1]]))
+    return start, np.diff(np.searchsorted(start, np.concatenate([[0], nl + 1, [len(b)]])))
+
+
 def _floats(path: str, data: bytes, starts, ends, idx, keyword: bytes, cols: int, lo: int) -> np.ndarray:
     """The first ``cols`` numbers of each ``keyword`` line (line indices ``idx``), ``lo`` at
-    least; NaN or inf is an error naming the line."""
+    least; NaN or inf is an error naming the line. Vectorised where every line of a run has the
+    same count (``v x y z``, ``v x y z r g b``, ``vt u v w``), line by line otherwise."""
     parts = []
     for first, last in _runs(idx):
         chunk = data[starts[first]:ends[last]]
         n = last - first + 1
-        values = _fromstring(_clean(chunk, keyword), np.float64)
-        if values is not None and values.size == n * cols:
-            values = values.reshape(n, cols)
-        else:  # other counts per line (v with w or colours, vt with 1 or 3), or a bad number
+        text = _clean(chunk, keyword)
+        values = _fromstring(text, np.float64)
+        k = values.size // n if values is not None and values.size % n == 0 else 0
+        if k >= max(lo, 1) and (k == cols or np.all(_tokens(text)[1] == k)):
+            values = values.reshape(n, k)[:, :cols]
+            if k < cols:
+                values = np.concatenate([values, np.zeros((n, cols - k))], axis=1)
+        else:  # several counts, or a bad number: line by line (which names the line)
             values = _floats_slow(path, chunk, first, keyword, lo, cols)
         bad = ~np.isfinite(values)
         if bad.any():
@@ -173,12 +188,8 @@ def _face_tokens(path: str, chunk: bytes, first: int):
     indices as written (1-based, negative relative); vectorised where every token of the run has
     the same form, line by line otherwise."""
     text = _clean(chunk, b"f")
-    b = np.frombuffer(text, np.uint8)
-    nl = np.flatnonzero(b == 10)
-    ch = (b != 32) & (b != 10)
-    tok_start = np.flatnonzero(ch & ~np.concatenate([[False], ch[:-1]]))
-    per_line = np.diff(np.searchsorted(tok_start, np.concatenate([[0], nl + 1, [len(b)]])))[:len(nl) + 1]
-    slash = np.flatnonzero(b == 47)
+    tok_start, per_line = _tokens(text)
+    slash = np.flatnonzero(np.frombuffer(text, np.uint8) == 47)
     nt = len(tok_start)
     if nt:
         per_tok = np.bincount(np.searchsorted(tok_start, slash, side="right") - 1, minlength=nt)
@@ -236,6 +247,13 @@ def _resolve(path, raw, before, total, line_of_tok, what):
     return out
 
 
+def _join_continued(m) -> bytes:
+    """A line continued over several (``a \\`` newline ``b``) as one, followed by as many
+    blank lines as it took, so that the lines after it keep their numbers."""
+    text = m.group()
+    return text.replace(b"\\\n", b"  ") + b"\n" * text.count(b"\\\n")
+
+
 def _index(data: bytes):
     """The bytes (padded with newlines) and each line's start and end offsets."""
     buf = np.frombuffer(data + b"\n\n\n", np.uint8)
@@ -252,8 +270,8 @@ def read_obj(path: str) -> ObjMesh:
         raise ObjError(path, None, f"cannot read: {e.strerror or e}") from None
     if b"\r" in data:
         data = data.replace(b"\r", b" ")
-    if b"\\\n" in data:  # a line continued on the next (the OBJ specification's backslash)
-        data = data.replace(b"\\\n", b"  ")
+    if b"\\\n" in data:  # lines continued (a backslash at the end): joined, blank lines after them
+        data = re.sub(rb"(?:[^\n]*?\\\n)+[^\n]*", _join_continued, data)
     buf, starts, ends = _index(data)
     if np.any(((buf[starts] == 32) | (buf[starts] == 9)) & (starts < len(data))):  # statements indented
         data = re.sub(rb"(?m)^[ \t]+", b"", data)

@@ -788,3 +788,18 @@ def test_the_default_epsilon_counts_only_the_vertices_faces_use(tmp_path):
     eye = np.array([0.5, 0.5, 3])
     pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], eye])
     np.testing.assert_allclose(got, 1e-4 * np.linalg.norm(pts.max(0) - pts.min(0)), rtol=1e-12)
+
+
+def test_continued_lines_and_long_vertex_lines(tmp_path):
+    # a backslash continues a statement on the next line; lines after it keep their numbers.
+    # 'v x y z r g b' (vertex colours) and 'vt u v w' on every line: the first numbers are kept
+    text = ("v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\nvt 0 0 0\nvt 1 0 0\nvt 1 1 0\n"
+            "f 1/1 2/2 \\\n 3/3 \\\n 4/3\nf 1 2 x\n")
+    path = write(tmp_path, "a.obj", text)
+    with pytest.raises(ObjError, match=r"a\.obj:11: cannot parse the face vertex 'x'"):
+        read_obj(path)
+    m = read_obj(write(tmp_path, "a.obj", text.replace("f 1 2 x\n", "f 1 3 4\n")))
+    np.testing.assert_array_equal(m.v, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(m.vt, [[0, 0], [1, 0], [1, 1]])
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 2, 3]])
+    np.testing.assert_array_equal(m.face_line, [8, 8, 11])
