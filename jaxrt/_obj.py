@@ -168,7 +168,7 @@ def _floats(path: str, data: bytes, starts, ends, idx, keyword: bytes, cols: int
         text = _clean(chunk, keyword)
         values = _fromstring(text, np.float64)
         k = values.size // n if values is not None and values.size % n == 0 else 0
-        if k >= max(lo, 1) and (k == cols or np.all(_tokens(text)[1] == k)):
+        if k >= max(lo, 1) and np.all(_tokens(text)[1] == k):
             values = values.reshape(n, k)[:, :cols]
             if k < cols:
                 values = np.concatenate([values, np.zeros((n, cols - k))], axis=1)

@@ -803,3 +803,10 @@ def test_continued_lines_and_long_vertex_lines(tmp_path):
     np.testing.assert_array_equal(m.vt, [[0, 0], [1, 0], [1, 1]])
     np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3], [0, 2, 3]])
     np.testing.assert_array_equal(m.face_line, [8, 8, 11])
+
+
+def test_a_short_vertex_line_is_found_even_where_the_total_count_fits(tmp_path):
+    # 2 + 4 numbers on two lines: as many as 3 + 3, and still the short line's error
+    write(tmp_path, "a.obj", "v 0 0\nv 1 0 0 1\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(ObjError, match=r"a\.obj:1: 'v' needs at least 3 numbers, got 2"):
+        read_obj(str(tmp_path / "a.obj"))
