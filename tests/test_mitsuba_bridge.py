@@ -285,6 +285,7 @@ def test_integrator_and_depth_mapping():
 
 @pytest.mark.parametrize("change, field", [
     ({"materials": {"m": {"rho": 0.5, "rho_s": 0.2}}}, "materials.m.rho_s"),
+    ({"materials": {"m": {"rho": 0.5, "rho_s": 0.2, "highlight": "blinn"}}}, "materials.m.rho_s"),
     ({"materials": {"m": {"rho_r": 1, "rho_t": 1, "eta": 1.5, "fresnel": "schlick"}}}, "materials.m.fresnel"),
     ({"materials": {"m": {"rho": 0.5, "rho_r": 0.2}}}, "materials.m.rho"),
     ({"materials": {"m": {"rho_t": 0.5}}}, "materials.m.rho_t"),

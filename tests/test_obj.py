@@ -666,14 +666,14 @@ def test_a_fits_result_mtl_reads_back_to_the_fitted_values(tmp_path):
     scene = jaxrt.load_scene(tmp_path / "room.json")
     jaxrt.save_image(str(tmp_path / "target.exr"), np.asarray(jaxrt.render(scene)))
     code = main(["fit", str(tmp_path / "room.json"), "--target", str(tmp_path / "target.exr"), "--params",
-                 "Material.001.rho,wall.rho", "--init", "Material.001.rho=[0.3,0.3,0.3],wall.rho=0.2", "--quiet",
+                 "Material.001.rho", "--init", "Material.001.rho=[0.3,0.3,0.3]", "--quiet",
                  "-o", str(tmp_path / "fit.json")])
     assert code == 0
     recovered = json.loads((tmp_path / "fit.json").read_text())["recovered"]
     np.testing.assert_allclose(recovered["Material.001.rho"], [0.6, 0.4, 0.2], rtol=1e-6)
     mats = read_mtl(str(tmp_path / "fit.mtl"))
-    for name in ("Material.001", "wall"):
-        np.testing.assert_allclose(mats[name].get("Kd"), recovered[f"{name}.rho"], rtol=1e-6)
+    np.testing.assert_allclose(mats["Material.001"].get("Kd"), recovered["Material.001.rho"], rtol=1e-6)
+    assert mats["wall"].get("Kd") == (0.5, 0.5, 0.5) and mats["wall"].get("illum") == 1  # not fitted: as it was
     assert mats["Material.001"].get("Ks") == (0.3, 0.3, 0.3) and mats["Material.001"].get("Ns") == 20.0
     assert "# lost" not in (tmp_path / "fit.mtl").read_text()
 
