@@ -26,7 +26,7 @@ DOC = {
         "glass": {"rho_r": 1, "rho_t": [1, 0.9, 0.8], "eta": 1.5},
         "wall": {"rho": {"texture": {"width": 4, "height": 3, "value": [0.3, 0.5, 0.7]}}},
         "shiny": {"rho": [0.2, 0.3, 0.6], "rho_s": 0.5, "p": 30, "rho_r": 0.1, "eta": 1.4},
-        "matte": {"rho": [0.7, 0.3, 0.2], "rho_s": 0.2, "p": 8},
+        "matte": {"rho": [0.7, 0.3, 0.2], "rho_s": 0.2, "p": 8, "highlight": "blinn"},
     },
     "shapes": [
         {"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
