@@ -31,10 +31,11 @@ from ._tricks import plain as plain
 from ._scene import Scene as Scene
 from ._scene import load_scene as load_scene
 from ._scene import scene_from_dict as scene_from_dict
+from ._obj import scene_around as obj_scene_doc
 from ._obj import write_mtl as write_mtl
 from . import optics as optics
 from .io import load_image as load_image
 from .io import save_image as save_image
 
 __all__ = ["Scene", "SceneError", "load_scene", "scene_from_dict", "parameters", "render", "render_batch", "batch_mismatch", "edge_step", "trace", "shade", "Record", "ray_parameters", "search_route", "save_image", "load_image",
-           "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain", "write_mtl"]
+           "enable_cache", "cache_dir", "CompileCounter", "Stored", "parse_path", "PathError", "COLOR_FIELDS", "plain", "write_mtl", "obj_scene_doc"]

@@ -780,6 +780,64 @@ written beside it (`fit.floor.rho.exr`, H x W x 3, rows from the top) and `fit.f
 ]
 
 
+OBJ_SCENES = [
+    md("""
+# 7. Scenes from a modeller: Wavefront OBJ + MTL
+
+Modellers (Blender, Maya, 3ds Max) export OBJ + MTL, and the classic test scenes ship that way. An `obj` shape
+brings in every face of an OBJ file with its MTL materials, mapped to the shading model by MTL's `illum` table
+(`Kd` is ρ, `Ks` ρ_s, `Ns` p, `Ni` η; a `Ke` makes the faces an area light); a fit writes its materials back as
+MTL. Here: the original Cornell box (public domain), loaded as it was found, rendered under its own ceiling
+light, one wall's colour refitted from a target, and the fitted MTL diffed against the original."""),
+    code(SETUP + '''
+import difflib, tempfile
+import fitting
+
+BOX = os.path.join(os.path.dirname(os.path.abspath(jaxrt.__file__)), "..", "tests", "data", "cornell_box",
+                   "CornellBox-Original.obj")'''),
+    md("""
+## Loading
+
+`jaxrt.obj_scene_doc` writes a scene around an OBJ file: a camera framing its bounding box, its MTL materials
+listed (editable, overriding the MTL's), and no point light here, since a material emits (`Ke 17 12 4`: the
+ceiling panel is an area light). The material names are the file's and work as parameter paths."""),
+    code('''
+doc = jaxrt.obj_scene_doc(BOX, width=W, height=H)
+doc["render"] = {"spp": 4, "sampler": "grid", "max_depth": 0}   # direct light only
+scene = jaxrt.scene_from_dict(doc, base_dir=os.path.dirname(BOX))
+print("materials:", ", ".join(scene.materials))
+print("lights:", [k for k in jaxrt.parameters(scene) if k.startswith("lights")])
+t0 = time.perf_counter(); image = np.asarray(jaxrt.render(scene)); print(f"render {time.perf_counter() - t0:.1f} s")
+show([image], ["the Cornell box under its ceiling light"], size=4)'''),
+    md("""
+## Refitting a wall's colour
+
+A target at the file's values, and a fit of the left wall's ρ from grey. ρ moves no ray, so the fit traces the box
+once (`jaxrt.trace`) and from then on only shades it (`jaxrt.shade`)."""),
+    code('''
+target = image
+result = fitting.fit(scene, target, ["leftWall.rho"], init={"leftWall.rho": [0.4, 0.4, 0.4]})
+print(f"{result.solver}: {result.result} after {result.steps} steps, {result.wall_time_s:.1f} s")
+print("recovered leftWall.rho:", np.round(result.recovered["leftWall.rho"], 6), " (the MTL's Kd: 0.63 0.065 0.05)")'''),
+    md("""
+## The fitted materials as MTL
+
+`jaxrt.write_mtl` writes a scene's materials through the inverse of the `illum` table (a fit's `RESULT.mtl`
+is the same) and reads back to the same materials. Diffed against the original file (its colour, emission,
+exponent and `illum` lines), only the fitted wall's numbers can differ, by the fit's precision."""),
+    code('''
+folder = tempfile.mkdtemp()
+out = os.path.join(folder, "fitted.mtl")
+jaxrt.write_mtl(out, scene, result.recovered)
+keep = ("newmtl", "Kd", "Ke", "Ns", "illum")
+def lines(path):
+    with open(path) as f:
+        return [" ".join(l.split("#")[0].split()) for l in f if l.strip().startswith(keep)]
+print("\\n".join(difflib.unified_diff(lines(BOX[:-4] + ".mtl"), lines(out), "CornellBox-Original.mtl", "fitted.mtl",
+                                    lineterm="", n=0)) or "no difference")'''),
+]
+
+
 NOTEBOOKS = {
     "01_shading.ipynb": SHADING,
     "02_gradients.ipynb": GRADIENTS,
@@ -787,6 +845,7 @@ NOTEBOOKS = {
     "04_speed_accuracy.ipynb": BENCH,
     "05_meshes.ipynb": MESHES,
     "06_textures.ipynb": TEXTURES,
+    "07_obj_scenes.ipynb": OBJ_SCENES,
 }
 
 
