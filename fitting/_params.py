@@ -7,7 +7,7 @@ in user units (what the renderer sees and what is reported):
 
 * interval ``(lo, hi)``: ``x = lo + (hi - lo) sigmoid(u)``; colours ``rho``, ``rho_s``, ``rho_r``,
   ``rho_t`` in ``(0, 1)``, ``eta`` in ``(1, 4)``;
-* positive ``x > lo``: ``x = lo + exp(u)``; ``p``, light powers and irradiances, ``ambient``,
+* positive ``x > lo``: ``x = lo + exp(u)``; ``p``, light powers, irradiances and radiances, ``ambient``,
   ``background`` (``lo = 0``).
 
 A start on or outside a bound has no finite ``u``; it is moved inside by ``NUDGE`` of the
@@ -87,7 +87,7 @@ def default_constraint(base: str) -> Constraint:
         return Constraint(INTERVAL, 0.0, 1.0)
     if field == "eta":
         return Constraint(INTERVAL, 1.0, 4.0)
-    return Constraint(POSITIVE, 0.0)  # p, power, irradiance, ambient, background
+    return Constraint(POSITIVE, 0.0)  # p, power, irradiance, radiance, ambient, background
 
 
 def hint(base: str) -> str:
@@ -102,7 +102,7 @@ def hint(base: str) -> str:
         return f"is anything reflected in {mat} in view?"
     if field == "rho_t":
         return f"is anything seen through {mat}?"
-    if field in ("ambient", "background", "power", "irradiance"):
+    if field in ("ambient", "background", "power", "irradiance", "radiance"):
         return f"does {base} reach any visible pixel?"
     return f"is a surface of {mat} visible and lit?"
 

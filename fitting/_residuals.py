@@ -241,7 +241,7 @@ def view_programs(key: _SceneKey, layout: ViewLayout, render_kw: tuple, once: bo
     of ``G``, one forward-mode tangent each. :class:`Problem` gives one row per fitted
     *parameter* (the three channels of a colour together) and splits the result into the
     Jacobian's columns by image channel: channel ``c`` of a colour (``rho``, ``rho_s``,
-    ``rho_r``, ``rho_t``, light power or irradiance, ``ambient``, ``background``) reaches only
+    ``rho_r``, ``rho_t``, light power, irradiance or radiance, ``ambient``, ``background``) reaches only
     channel ``c`` of the image, the shading being per channel and every branch choice carrying
     no derivative. A colour costs one tangent instead of three (the bundled scene's four
     parameters: 4 tangents, not 8; 0.51 s against 0.74 s a Jacobian at 160x120, spp 4).

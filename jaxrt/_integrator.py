@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
-from . import _lights, _materials
+from . import _materials, lights as _lights
 from ._materials import Materials
 from ._math import V3, dot, normalize, select, take, tangent_zero, uniform_at, where
 from ._tricks import computed, derivative_in_memory
@@ -136,9 +136,14 @@ class Frame(NamedTuple):
     v: V3  # unit, toward the ray's origin
     material: jnp.ndarray  # (N,) int32
     uv: Optional[tuple]  # ``(u, v)`` texture coordinates, in scenes with textures
-    light_l: tuple  # per light (``jaxrt._lights.rays`` order): V3 toward a point light; None (a constant) else
-    light_g: tuple  # per light: (N,) its visibility times its geometric factor (``L_i = power * g``)
+    # per light (scene order), per point: V3 toward it, (N,) for one point per ray, (N, K) for K;
+    # None where the direction is a constant (``jaxrt.lights.directions``)
+    light_l: tuple
+    light_g: tuple  # per light: its points' visibility times geometric factor (``L_i = parameter * g``)
     tir: Optional[jnp.ndarray] = None  # (N,) bool, where refraction is planned: total internal reflection
+    # per emitter (``jaxrt.lights.emitters``), in scenes with one: (N,) bool, the ray hit its
+    # emitting side (the shading adds its radiance)
+    emitted: Optional[tuple] = None
 
 
 class LevelRecord(NamedTuple):
@@ -154,24 +159,28 @@ class LevelRecord(NamedTuple):
     alive: jnp.ndarray
 
 
-def _trace_level(plan: Plan, scene, mats: Materials, rays: Rays, tmin, eps, children: bool):
+def _trace_level(plan: Plan, scene, mats: Materials, rays: Rays, tmin, eps, children: bool, key=None, offset=0):
     """The geometry of one level: its hits' :class:`Frame` (nearest hit, shading frame, each
-    light's shadow ray), the hit points, and, with ``children``, the candidate children's
-    directions and whether each can be a ray (``None`` without)."""
+    light's points and their shadow rays, the emitters seen), the hit points, and, with
+    ``children``, the candidate children's directions and whether each can be a ray (``None``
+    without). ``key``: the level's random key (jittered light points, drawn per global camera
+    sample: ``rays.sample + offset``)."""
     hit = closest_hit(scene.geometry, rays.o, rays.d, tmin, plan.accel, scene.far)
     surf = surface(scene.geometry, hit, rays.o, rays.d, texcoords=bool(plan.textures))
     missed = hit.kind == MISS
     v = -rays.d
-    inside = dot(surf.ng, rays.d) > 0  # the ray arrives from the shape's inside
+    facing = dot(surf.ng, rays.d)
+    inside = facing > 0  # the ray arrives from the shape's inside
     ng = surf.ng * select(inside, -1.0, 1.0)
     n = where(dot(surf.ns, ng) < 0, -surf.ns, surf.ns)
-    ls, gs = [], []
+    ls, gs = (), ()
     if plan.diffuse or plan.phong:
-        for light in _lights.rays(scene.lights, surf.x):
-            blocked = occluded(scene.geometry, surf.x, light.l, eps, light.tmax - eps, plan.accel)
-            ls.append(None if light.directional else light.l)
-            gs.append(select(blocked, 0.0, light.factor))
-    frame = Frame(missed, inside, n, v, surf.material, surf.uv, tuple(ls), tuple(gs))
+        key = jax.random.key(0) if key is None else key
+        sampling = _lights.Sampling(eps, plan.sampler in ("stratified", "random"), key, rays.sample + offset)
+        ls, gs = _lights.shadowed(scene.lights, surf.x, sampling,
+                                  lambda o, d, t0, t1: occluded(scene.geometry, o, d, t0, t1, plan.accel))
+    emitted = _lights.seen(scene.lights, hit, facing < 0)
+    frame = Frame(missed, inside, n, v, surf.material, surf.uv, ls, gs, emitted=emitted)
     if not children:
         return frame, surf.x, None, None
     m = surf.material
@@ -196,6 +205,8 @@ def _shade_level(plan: Plan, scene, mats: Materials, params, frame: Frame, w: V3
     candidate child (mirror, refracted: ``w`` times ``w_r``, ``w_t``)."""
     at = _materials.at_hits(plan, mats, frame.material, frame.uv)
     local = _materials.local(plan, scene, at, params, frame)
+    if frame.emitted is not None:  # the emitters seen directly
+        local = local + _lights.emitted(scene.lights, params, frame.emitted)
     radiance = where(frame.missed, V3.of(params["background"]), local)
     contrib = where(alive, w * radiance, 0.0)
     if not children:
@@ -203,11 +214,13 @@ def _shade_level(plan: Plan, scene, mats: Materials, params, frame: Frame, w: V3
     return contrib, tuple(w * b for b in _materials.branch_weights(plan, at, frame))
 
 
-def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key, record=False):
+def _level(plan: Plan, scene, mats: Materials, params, rays: Rays, tmin, eps, depth: int, key, record=False,
+           offset=0):
     """Trace and shade one level; return its contribution per ray, the candidate children and,
-    with ``record``, its :class:`Frame`."""
+    with ``record``, its :class:`Frame`. ``key``: the level's; ``offset``: the global index of the
+    batch's first camera sample."""
     children = depth < plan.max_depth and (plan.mirror or plan.refract)
-    frame, x, ds, oks = _trace_level(plan, scene, mats, rays, tmin, eps, children)
+    frame, x, ds, oks = _trace_level(plan, scene, mats, rays, tmin, eps, children, key, offset)
     contrib, ws = _shade_level(plan, scene, mats, params, frame, rays.w, rays.alive, children)
     br = None
     if children:
@@ -589,7 +602,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             return 0.0 if first is True else e if first is False else select(first, jnp.zeros_like(e), e)
 
         body = lambda s, m, p, r, e, k: _level(plan, s, m, p, r, tmin(e), e,
-                                                plan.max_depth if last else 0, k, record)
+                                                plan.max_depth if last else 0, k, record, offset)
         run = lambda r: jax.checkpoint(body, policy=_KEEP_SEARCH)(scene, mats, params, r, eps, jax.random.fold_in(key, depth))
         n = rays.alive.shape[0]
         nxt = sched.cap_after(cap)

@@ -11,7 +11,8 @@ from typing import NamedTuple, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from . import _lights, _shading, _texture
+from . import _shading, _texture
+from . import lights as _lights
 from ._math import V3, dot, scale, select, take, where
 from ._texture import Texture
 from ._optics import fresnel_exact, fresnel_schlick
@@ -85,8 +86,9 @@ def at_hits(plan, mats: Materials, m, uv=None) -> Materials:
 
 def local(plan, scene, at: Materials, params, frame) -> V3:
     """Ambient, Lambert and Phong at a level's hits (``frame``: :class:`jaxrt._integrator.Frame`,
-    which holds each light's direction and its visibility times its geometric factor, so that
-    ``L_i = power * g``); ``at``: :func:`at_hits`."""
+    which holds, per light, the direction to each of its points and their visibility times their
+    geometric factor, so that ``L_i = parameter * g``); ``at``: :func:`at_hits`. A light with
+    ``K`` points per ray (``(N, K)`` entries) sums its terms over them."""
     zero = jnp.zeros(frame.material.shape, frame.n.dtype)
     out = V3(zero, zero, zero)
     if plan.ambient:
@@ -94,14 +96,23 @@ def local(plan, scene, at: Materials, params, frame) -> V3:
     if not (plan.diffuse or plan.phong):
         return out
     fixed = _lights.directions(scene.lights)
-    for path, l, c, g in zip(_lights.paths(scene.lights), frame.light_l, fixed, frame.light_g):
+    for path, l, c, g in zip(scene.lights.paths, frame.light_l, fixed, frame.light_g):
         l = c if l is None else l
         li = scale(V3.of(params[path]), g)
+        points = jnp.ndim(g) > 1  # (N, K): K points per ray
+        each = _per_point if points else (lambda a: a)
+        term = V3(0.0, 0.0, 0.0)
         if plan.diffuse:
-            out = out + _shading.lambert(at.rho, li, frame.n, l)
+            term = term + _shading.lambert(each(at.rho), li, each(frame.n), l)
         if plan.phong:
-            out = out + _shading.phong(at.rho_s, at.p, li, frame.n, l, frame.v)
+            term = term + _shading.phong(each(at.rho_s), each(at.p), li, each(frame.n), l, each(frame.v))
+        out = out + (term.map(lambda a: jnp.sum(a, axis=1)) if points else term)
     return out
+
+
+def _per_point(a):
+    """A per-ray field (:class:`V3` or array of ``(N,)``) with an axis of points, ``(N, 1)``."""
+    return a.map(lambda c: c[:, None]) if isinstance(a, V3) else a[:, None]
 
 
 def branch_weights(plan, at: Materials, frame) -> tuple:

@@ -23,6 +23,8 @@ from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate, with_texcoords
 from .geometry._mesh import load_mesh
+from .lights import Faces, Lights
+from .lights import parse as parse_lights
 
 from ._materials import COLOR_FIELDS, FRESNEL
 from ._materials import FIELDS as MATERIAL_FIELDS
@@ -74,19 +76,6 @@ class Camera(eqx.Module):
     fov: Float[Array, ""]  # a value: cameras with other fields of view share one program
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
-
-
-class Lights(eqx.Module):
-    """Point lights (power in the parameters) and directional lights (irradiance in the parameters)."""
-
-    position: Float[Array, "Lp 3"]
-    direction: Float[Array, "Ld 3"]  # unit, toward the light
-    point_paths: tuple[str, ...] = eqx.field(static=True)
-    directional_paths: tuple[str, ...] = eqx.field(static=True)
-
-    @property
-    def count(self) -> int:
-        return len(self.point_paths) + len(self.directional_paths)
 
 
 class Scene(eqx.Module):
@@ -152,9 +141,9 @@ class _Loader:
         }
         names, fresnel, textures = self.materials(doc.get("materials", {}), params)
         index = {name: i for i, name in enumerate(names)}
-        spheres, planes, patches, points = self.shapes(doc.get("shapes", []), index,
-                                                       {names[t.material] for t in textures})
-        lights = self.lights(doc.get("lights", []), params)
+        spheres, planes, patches, points, faces = self.shapes(doc.get("shapes", []), index,
+                                                              {names[t.material] for t in textures})
+        lights = parse_lights(self.r, doc.get("lights", []), params, faces)
         points.append(np.asarray(camera.eye)[None])
         pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
         settings = self.settings(doc.get("render", {}), pts)
@@ -231,15 +220,17 @@ class _Loader:
         return tuple(names), tuple(fresnel), tuple(textures)
 
     def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset()):
-        """The shapes as arrays per kind; ``textured``: the names of the textured materials (their
-        shapes need texture coordinates, and the patches carry them where any exists)."""
+        """The shapes as arrays per kind, the points that bound them and, per shape, its faces
+        (:class:`~jaxrt.lights.Faces`, for the area lights on it); ``textured``: the names of the
+        textured materials (their shapes need texture coordinates, and the patches carry them
+        where any exists)."""
         r = self.r
         if not isinstance(shapes, list):
             raise r.fail("shapes", "expected a list of shapes")
         sph = {"center": [], "radius": [], "material": []}
         pln = {"point": [], "normal": [], "material": []}
         pat = {"v0": [], "e1": [], "e2": [], "normals": [], "quad": [], "material": [], "uv": []}
-        points = []
+        points, faces = [], []
         keys = {
             "sphere": ("center", "radius"),
             "plane": ("point", "normal"),
@@ -268,6 +259,7 @@ class _Loader:
             if kind == "plane" and mname in textured:
                 raise r.fail(field, f"material {mname!r} is textured, and a plane has no texture coordinates "
                                     "(use a quad)")
+            first = sum(len(a) for a in pat["quad"])
             if kind == "sphere":
                 c = r.vector(s["center"], f"{field}.center")
                 rad = r.number(s["radius"], f"{field}.radius", gt=0)
@@ -320,6 +312,11 @@ class _Loader:
                 self._add_patches(pat, a, b - a, c - a, normals, False, mat,
                                   uv[f] if uv is not None else np.zeros((len(f), 3, 2)))
                 points += [v.min(0), v.max(0)]
+            if kind in ("sphere", "plane"):
+                faces.append(Faces(kind, None, None, None, None, first, first))
+            else:
+                faces.append(Faces(kind, pat["v0"][-1], pat["e1"][-1], pat["e2"][-1], pat["quad"][-1], first,
+                                   first + len(pat["quad"][-1])))
         spheres = planes = patches = None
         if sph["radius"]:
             spheres = Spheres(np.array(sph["center"]), np.array(sph["radius"]), np.array(sph["material"], np.int32))
@@ -331,37 +328,13 @@ class _Loader:
             if textured:  # only a scene with textures carries texture coordinates
                 patches = with_texcoords(patches, np.concatenate(pat["uv"]))
             patches = accelerate(patches)  # BVH and Embree key, built once here
-        return spheres, planes, patches, points
+        return spheres, planes, patches, points, faces
 
     @staticmethod
     def _add_patches(pat, v0, e1, e2, normals, quad, mat, uv):
         n = len(v0)
         pat["v0"].append(v0), pat["e1"].append(e1), pat["e2"].append(e2), pat["normals"].append(normals)
         pat["quad"].append(np.full(n, quad)), pat["material"].append(np.full(n, mat)), pat["uv"].append(uv)
-
-    def lights(self, lights: Any, params: dict) -> Lights:
-        r = self.r
-        if not isinstance(lights, list):
-            raise r.fail("lights", "expected a list of lights")
-        pos, dirs, ppaths, dpaths = [], [], [], []
-        for k, light in enumerate(lights):
-            field = f"lights[{k}]"
-            if not isinstance(light, dict):
-                raise r.fail(field, "expected an object")
-            if "type" not in light:
-                raise r.fail(f"{field}.type", "missing required field")
-            kind = r.string(light["type"], f"{field}.type", ("point", "directional"))
-            if kind == "point":
-                light = r.object(light, field, ("type", "position", "power"), required=("position", "power"))
-                pos.append(r.vector(light["position"], f"{field}.position"))
-                params[f"{field}.power"] = r.color(light["power"], f"{field}.power")
-                ppaths.append(f"{field}.power")
-            else:
-                light = r.object(light, field, ("type", "direction", "irradiance"), required=("direction", "irradiance"))
-                dirs.append(r.direction(light["direction"], f"{field}.direction"))
-                params[f"{field}.irradiance"] = r.color(light["irradiance"], f"{field}.irradiance")
-                dpaths.append(f"{field}.irradiance")
-        return Lights(np.array(pos).reshape(-1, 3), np.array(dirs).reshape(-1, 3), tuple(ppaths), tuple(dpaths))
 
 
 def default_sampler(spp: int) -> str:

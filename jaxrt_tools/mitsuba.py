@@ -45,7 +45,11 @@ Lights
     point: ``intensity = power / (4 pi)`` (Mitsuba's radiance is intensity / r^2, ours
     ``L_i = power / (4 pi r^2)``).  directional: Mitsuba's ``direction`` is the way
     light travels, ours points toward the light, so it is negated; ``irradiance`` as
-    is.  background -> ``constant`` emitter with ``radiance = background``.
+    is.  area (on a quad, triangle or mesh) -> an ``area`` emitter of ``radiance = Le``
+    attached to that shape (Mitsuba's is one-sided, emitting on the side of the normal, as
+    ours; ``two_sided`` is an error); Mitsuba integrates the emitter by sampling it, ours
+    sums ``samples`` points per face, so the two agree to Mitsuba's noise plus our
+    quadrature error.  background -> ``constant`` emitter with ``radiance = background``.
 Shapes
     sphere -> ``sphere`` (outward normals, no ``flip_normals``); quad -> ``rectangle``
     whose ``to_world`` has columns ``(edge1/2, edge2/2, n, centre)``, so ``[-1, 1]^2``
@@ -121,6 +125,7 @@ _KEYS = {
     "transform": {"scale", "rotate", "translate", "matrix"},
     "point": {"position", "power"},
     "directional": {"direction", "irradiance"},
+    "area": {"shape", "radiance", "samples", "two_sided"},
 }
 
 
@@ -534,6 +539,20 @@ def _emitter(light, where):
             "irradiance": _spectrum(_rgb(light["irradiance"], f"{where}.irradiance"))}
 
 
+def _area_emitter(doc, light, where):
+    """``(shape key, emitter dict)`` of an area light: an ``area`` emitter for its shape."""
+    _check_keys(light, _KEYS["area"] | {"type"}, where)
+    shapes = doc.get("shapes", [])
+    k = light.get("shape")
+    if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < len(shapes):
+        raise ValueError(f"{where}.shape: expected the index of a shape, got {k!r}")
+    if shapes[k].get("type") not in ("quad", "triangle", "mesh"):
+        raise ValueError(f"{where}.shape: an area light needs a quad, a triangle or a mesh")
+    if light.get("two_sided", False):
+        raise ValueError(f"{where}.two_sided: Mitsuba's area emitter is one-sided")
+    return f"shape_{k}", {"type": "area", "radiance": _spectrum(_rgb(light["radiance"], f"{where}.radiance"))}
+
+
 # ----------------------------------------------------------------------------- public API
 
 
@@ -619,7 +638,13 @@ def to_mitsuba(doc, *, base_dir=".", integrator=None, max_depth=None, spp=None, 
         scene["integrator"] = {"type": "path", "max_depth": m, "rr_depth": m + 1}
     scene.update(shapes)
     for i, light in enumerate(doc.get("lights", [])):
-        scene[f"light_{i}"] = _emitter(light, f"lights[{i}]")
+        if light.get("type") == "area":
+            key, emitter = _area_emitter(doc, light, f"lights[{i}]")
+            if "emitter" in scene[key]:
+                raise ValueError(f"lights[{i}].shape: a second area light on one shape")
+            scene[key]["emitter"] = emitter
+        else:
+            scene[f"light_{i}"] = _emitter(light, f"lights[{i}]")
     if any(background):
         scene["background"] = {"type": "constant", "radiance": _spectrum(background)}
     return scene
@@ -632,7 +657,8 @@ def passes(doc, **kwargs) -> list:
     evaluated exactly by one emitter sample), plus, for a non-zero background, one
     scene with no lights in which every diffuse ``rho`` is 0 (the environment then only
     reaches the image through camera misses and mirror/glass paths, as in ours).  Light
-    passes are skipped when no shape is diffuse (they would be black).  Keyword
+    passes are skipped when no shape is diffuse (they would be black), except area lights'
+    (an emitter is also seen directly).  Keyword
     arguments as for :func:`to_mitsuba`; the integrator is resolved once, on ``doc``.
     """
     _check_doc(doc)
@@ -640,8 +666,9 @@ def passes(doc, **kwargs) -> list:
                                                       kwargs.get("max_depth"))
     kwargs["max_depth"] = depth
     out = []
-    if any(_is_diffuse(m) for _, m in _used_materials(doc)):
-        for light in doc.get("lights", []):
+    diffuse = any(_is_diffuse(m) for _, m in _used_materials(doc))
+    for light in doc.get("lights", []):
+        if diffuse or light.get("type") == "area":
             out.append(to_mitsuba(dict(doc, lights=[light], background=0), **kwargs))
     if any(_rgb(doc.get("background", 0), "background")):
         black = copy.deepcopy(doc)

@@ -20,7 +20,8 @@ from jax.flatten_util import ravel_pytree
 from jax.test_util import check_grads
 
 import jaxrt
-from jaxrt import _lights, _shading
+from jaxrt import _shading
+from jaxrt.lights import _directional, _point
 from jaxrt._math import normalize, safe_div, safe_pow, safe_sqrt
 from jaxrt._optics import fresnel_exact, fresnel_schlick, reflect, refract
 
@@ -168,14 +169,14 @@ def test_point_light(dist):
     pos = _a(0.3, 1.0, -0.2) * dist
     x = X * dist * 0.1
     def f(pos, power, x):
-        inc = _lights.point(pos, power, x)
+        inc = _point.incident(pos, power, x)
         return inc.l, inc.li, inc.tmax
     check_grads(f, (pos, _a(300.0, 200.0, 100.0), x), order=1, modes=("fwd", "rev"), eps=1e-7 * dist)
 
 
 def test_directional_light():
     def f(direction, irradiance, x):
-        inc = _lights.directional(direction, irradiance, x)
+        inc = _directional.incident(direction, irradiance, x)
         return inc.l, inc.li
     check_grads(f, (_unit(-1, 2, 1), _a(1.0, 0.95, 0.9), X), order=1, modes=("fwd", "rev"))
 

@@ -7,6 +7,7 @@ import math
 import os
 
 import hypothesis.strategies as st
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -117,7 +118,7 @@ def test_valid_document_loads_with_everything(scene_dir):
     assert float(params["glass.eta"]) == 1.5 and float(params["plastic.p"]) == 40
     assert set(params) == {"ambient", "background", "lights[0].power", "lights[1].irradiance"} | {
         f"{m}.{f}" for m in s.materials for f in ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")}
-    np.testing.assert_allclose(np.asarray(s.lights.direction[0]), np.array([-1, 2, 1]) / math.sqrt(6), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(s.lights.arrays[1].direction), np.array([-1, 2, 1]) / math.sqrt(6), atol=1e-15)
 
 
 def test_defaults():
@@ -446,7 +447,7 @@ def test_extreme_but_finite_inputs_load_with_finite_derived_values():
     s = jaxrt.scene_from_dict(d, base_dir=_tmp_mesh_dir())
     np.testing.assert_allclose(np.asarray(s.camera.up), [0, 1, 0], atol=1e-15)
     np.testing.assert_allclose(np.asarray(s.geometry.planes.normal[0]), [0, 2**-0.5, 2**-0.5], atol=1e-15)
-    np.testing.assert_allclose(np.asarray(s.lights.direction[0]), np.array([-1, 2, 1]) / math.sqrt(6), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(s.lights.arrays[1].direction), np.array([-1, 2, 1]) / math.sqrt(6), atol=1e-15)
     ref = jaxrt.scene_from_dict(VALID, base_dir=_tmp_mesh_dir())
     np.testing.assert_allclose(np.asarray(s.geometry.patches.v0), np.asarray(ref.geometry.patches.v0), atol=1e-15)
     big = {"camera": {**VALID["camera"], "eye": [1e307, 1e307, 1e307], "look_at": [-1e307, -1e307, 0]},
@@ -549,8 +550,7 @@ def _check_outcome(d):
         assert str(e) == f"fuzz.json: {e.field}: {e.problem}" and "\n" not in str(e)
         return None
     # whatever loads is usable: every derived number is finite
-    for leaf in [*s.params.values(), s.camera.eye, s.camera.look_at, s.camera.up, s.lights.position,
-                 s.lights.direction]:
+    for leaf in [*s.params.values(), s.camera.eye, s.camera.look_at, s.camera.up, *jax.tree.leaves(s.lights)]:
         assert np.all(np.isfinite(np.asarray(leaf)))
     for g in (s.geometry.spheres, s.geometry.planes, s.geometry.patches):
         if g is not None:

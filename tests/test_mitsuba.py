@@ -370,3 +370,47 @@ def test_textured_quad_sphere_and_mesh(tmp_path, record_property, kind):
     assert s["texture_pixels"] > 0.8 * s["shape_pixels"] > 0.1 * s["pixels"]  # the texture is what it shows
     assert s["over_1e-3"] <= 0.01 * s["pixels"]
     assert s["rms"] < 2e-5
+
+
+# ----------------------------------------------------------------------------- (6) area lights
+
+
+def test_area_light_over_a_diffuse_scene(record_property):
+    """A ceiling quad emitter (``rectangle`` area emitter in Mitsuba) over a diffuse floor, wall
+    and sphere, the emitter seen directly; direct integrator, the same 8 x 8 grid of pixel
+    samples on both sides. Ours sums 64 fixed points per face (deterministic: its error is the
+    quadrature's, ~1e-3 relative next to the emitter and far below elsewhere); Mitsuba samples
+    the emitter once per pixel sample, so it is rendered with 16 seeds and its noise estimated
+    per pixel from their spread. The two agree within that noise: the differences divided by
+    it are distributed as a unit normal (their mean square near 1), and the image means agree
+    to a few times the noise of the mean."""
+    doc = {"camera": {"eye": [0, 1, 3.2], "look_at": [0, 0.8, 0], "up": [0, 1, 0], "fov": 50,
+                      "width": 32, "height": 24},
+           "render": {"spp": 64, "sampler": "grid"},
+           "materials": {"white": {"rho": 0.7}, "red": {"rho": [0.6, 0.1, 0.1]}, "lamp": {}},
+           "shapes": [{"type": "quad", "corner": [-1.5, 0, 1.5], "edge1": [3, 0, 0], "edge2": [0, 0, -3],
+                       "material": "white"},
+                      {"type": "quad", "corner": [-1.5, 0, -1], "edge1": [3, 0, 0], "edge2": [0, 2, 0],
+                       "material": "white"},
+                      {"type": "sphere", "center": [0.3, 0.4, 0], "radius": 0.4, "material": "red"},
+                      {"type": "quad", "corner": [-0.4, 1.8, -0.4], "edge1": [0.8, 0, 0], "edge2": [0, 0, 0.8],
+                       "material": "lamp"}],
+           "lights": [{"type": "area", "shape": 3, "radiance": [4, 3.5, 3], "samples": 64}]}
+    a = ours(doc)
+    seeds = np.stack([mitsuba(doc, seed=s) for s in range(16)])
+    b = seeds.mean(0)
+    se = seeds.std(0, ddof=1) / math.sqrt(len(seeds))
+    noisy = se > 1e-6  # the emitter seen directly and unlit pixels are exact in both
+    z = (a - b)[noisy] / se[noisy]
+    s = stats(a, b)
+    s["mean_z2"] = float(np.mean(z ** 2))
+    s["over_4_sigma"] = int(np.sum(np.abs(z) > 4))
+    s["noisy_values"] = int(noisy.sum())
+    s["mean_rel_diff"] = float(a.mean() / b.mean() - 1)
+    s["mean_rel_noise"] = float(np.sqrt(np.sum(se ** 2)) / se.size / b.mean())
+    s["max_exact"] = stats(a, b, ~noisy)["max"]
+    report(record_property, "area_light", s)
+    assert a.max() > 1 and noisy.sum() > 0.8 * a.size  # the emitter seen, most of the scene lit
+    assert s["max_exact"] < 1e-5
+    assert 0.5 < s["mean_z2"] < 2.0 and s["over_4_sigma"] <= 0.002 * z.size
+    assert abs(s["mean_rel_diff"]) < 5 * s["mean_rel_noise"] + 1e-4

@@ -25,7 +25,8 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import jaxrt
-from jaxrt import _lights, _shading
+from jaxrt import _shading
+from jaxrt.lights import _directional, _point
 from jaxrt._math import normalize, safe_div, safe_pow, safe_sqrt
 from jaxrt._optics import fresnel_exact, fresnel_schlick, refract
 from jaxrt.geometry import _patch, _plane
@@ -321,7 +322,7 @@ def test_refract_and_fresnel_are_continuous_through_eta_one():
 # ------------------------------------------------------------------------------------------------
 
 def _point_light(pos, power, x):
-    inc = _lights.point(pos, power, x[None])
+    inc = _point.incident(pos, power, x[None])
     return jnp.sum(inc.li) + jnp.sum(inc.l * jnp.asarray([1.0, 2.0, 3.0], x.dtype)) + jnp.sum(inc.tmax)
 
 
@@ -338,7 +339,7 @@ def test_point_light_at_every_distance(dtype):
         val, g, j = _point_b(args)
         assert finite(val, g, j)
         agree_all(g, j)
-        li = np.asarray(jax.vmap(lambda p, f, x: _lights.point(p, f, x[None]).li[0, 0])(*args), np.float64)
+        li = np.asarray(jax.vmap(lambda p, f, x: _point.incident(p, f, x[None]).li[0, 0])(*args), np.float64)
         assert li[0] == 0.0  # a light at the shading point itself gives nothing, not inf
         np.testing.assert_allclose(li[1:], 300.0 / (4 * math.pi * np.array(dists[1:]) ** 2), rtol=1e-5)
 
