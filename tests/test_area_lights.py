@@ -172,21 +172,22 @@ def _faces(v0, e1, e2, quad):
 
 
 def test_points_sit_at_the_cell_centres_or_jittered_inside_their_cells():
-    quad = _area.area_light(_faces([0, -1, 0], [2, 0, 0], [0, 0, 2], True), 4)
+    quad = _area.area_light(_faces([0, -1, 0], [0, 0, 2], [2, 0, 0], True), 4)  # facing up, toward x = 0
     for jitter in (False, True):
         p = _points(quad, jitter)
         y = np.stack([np.asarray(c) for c in p.l], -1) * np.asarray(p.tmax)[..., None]  # y - x, x = 0
         assert y.shape == (3, 4, 3) and np.allclose(y[..., 1], -1)
         if not jitter:
-            np.testing.assert_allclose(y[0, :, [0, 2]].T, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [1.5, 1.5]])
+            np.testing.assert_allclose(y[0, :, [2, 0]].T, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [1.5, 1.5]])
+            assert np.all(np.asarray(p.g) > 0)
             assert np.allclose(y[0], y[1])
         else:
-            cell = np.floor(y[..., [0, 2]]).astype(int)  # each point in its own cell
+            cell = np.floor(y[..., [2, 0]]).astype(int)  # each point in its own cell
             np.testing.assert_array_equal(cell, np.broadcast_to([[0, 0], [1, 0], [0, 1], [1, 1]], (3, 4, 2)))
             assert not np.allclose(y[0], y[1])  # drawn per shading point
             again = _points(quad, True)
-            np.testing.assert_array_equal(np.asarray(again.g), np.asarray(p.g))  # repeatable
-            assert not np.allclose(np.asarray(_points(quad, True, seed=1).g), np.asarray(p.g))
+            np.testing.assert_array_equal(np.asarray(again.tmax), np.asarray(p.tmax))  # repeatable
+            assert not np.allclose(np.asarray(_points(quad, True, seed=1).tmax), np.asarray(p.tmax))
 
 
 def test_triangle_cells_are_spread_evenly_by_area():
