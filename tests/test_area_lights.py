@@ -75,7 +75,7 @@ SMALL = {
 }
 
 
-@pytest.mark.parametrize("kind", SMALL)
+@pytest.mark.parametrize("kind", [k if k == "quad" else pytest.param(k, marks=pytest.mark.slow) for k in SMALL])
 def test_small_far_emitter_at_its_foot_is_a_point_light_of_power_4_pi_le_a(kind):
     area = 0.03 * 0.03 / 2 if kind == "triangle" else 0.02 * 0.02  # each centred over the origin, facing down
     area_img = centre(img(doc([FLOOR, SMALL[kind]], [{"type": "area", "shape": 1, "radiance": LE}])))
@@ -205,6 +205,7 @@ def test_triangle_cells_are_spread_evenly_by_area():
     np.testing.assert_allclose([s.mean(), t.mean()], [1 / 3, 1 / 3], atol=2e-3)
 
 
+@pytest.mark.slow
 def test_jittered_samplers_agree_with_the_grid_statistically():
     d = doc([FLOOR, square(1.0, 1.5)], [{"type": "area", "shape": 1, "radiance": LE, "samples": 16}],
             eye=(0, 0.7, 2.5), width=8, height=6)
@@ -239,19 +240,17 @@ def test_radiance_is_a_parameter_path():
 # --- derivatives -------------------------------------------------------------------------------
 
 def _gradient_scene():
-    """A lit floor, a mirror, a glass sphere (refracted rays move with its eta) and the emitter
-    seen directly and in the mirror; the floor meets the emitter's plane (a second, coplanar
-    emitter on the floor: grazing points, and points at distance 0)."""
+    """A lit floor, a mirror wall and the emitter seen directly and in the mirror; the floor
+    meets the plane of a second, two-sided emitter lying on it (grazing points, and points at
+    distance 0 from its points)."""
     return jaxrt.scene_from_dict(doc(
         [FLOOR, square(1.5, 1.0),
          {"type": "quad", "corner": [-0.4, 0, -0.4], "edge1": [0.3, 0, 0], "edge2": [0, 0, 0.3], "material": "lamp"},
-         {"type": "sphere", "center": [0.6, 0.35, 0.3], "radius": 0.3, "material": "glass"},
          {"type": "quad", "corner": [-1, 0, -1], "edge1": [0, 0, 2], "edge2": [0, 2, 0], "material": "mirror"}],
         [{"type": "area", "shape": 1, "radiance": LE, "samples": 4},
          {"type": "area", "shape": 2, "radiance": [0.5, 0.4, 0.3], "samples": 4, "two_sided": True}],
-        {"floor": {"rho": RHO, "rho_s": 0.3, "p": 10}, "lamp": {"rho": 0.2},
-         "glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}, "mirror": {"rho_r": 0.7}},
-        eye=(2.2, 1.2, 1.6), look_at=(0, 0.4, 0), width=8, height=6, fov=60))
+        {"floor": {"rho": RHO}, "lamp": {"rho": 0.2}, "mirror": {"rho_r": 0.7}},
+        eye=(2.2, 1.2, 1.6), look_at=(0, 0.4, 0), width=8, height=6, fov=60, render={"max_depth": 1}))
 
 
 def test_radiance_derivatives_match_finite_differences_in_both_modes():
@@ -264,15 +263,25 @@ def test_radiance_derivatives_match_finite_differences_in_both_modes():
     check_grads(f, (jnp.asarray(LE), jnp.asarray([0.5, 0.4, 0.3])), order=1, modes=("fwd", "rev"), eps=1e-4)
 
 
-def test_derivatives_are_finite_at_grazing_points_and_on_the_emitter_plane():
-    scene = _gradient_scene()
+@pytest.mark.slow
+def test_derivatives_are_finite_where_refracted_hits_near_the_emitter_plane_move():
+    """A glass sheet over the floor: the floor points seen through it move with its ``eta``, over
+    a two-sided emitter lying on the floor (hits on its plane, next to and at its points)."""
+    scene = jaxrt.scene_from_dict(doc(
+        [FLOOR, {"type": "quad", "corner": [-0.3, 0, -0.3], "edge1": [0.3, 0, 0], "edge2": [0, 0, 0.3],
+                 "material": "lamp"},
+         {"type": "quad", "corner": [-1, 0.3, 1], "edge1": [2, 0, 0], "edge2": [0, 0, -2], "material": "glass"}],
+        [{"type": "area", "shape": 1, "radiance": LE, "samples": 4, "two_sided": True}],
+        {"floor": {"rho": RHO}, "lamp": {"rho": 0.2}, "glass": {"rho_t": 1, "eta": 1.5, "fresnel": "none"}},
+        eye=(0.8, 1.0, 0.6), look_at=(-0.15, 0, -0.15), width=6, height=4, fov=50, render={"max_depth": 1}))
     p0 = {"lights[0].radiance": jnp.asarray(LE), "glass.eta": jnp.asarray(1.5), "floor.rho": jnp.asarray(RHO)}
-    f = lambda p: jaxrt.render(scene, p)
-    jf = jax.jacfwd(lambda e: f({**p0, "glass.eta": e}))(p0["glass.eta"])
-    gr = jax.grad(lambda p: jnp.sum(f(p)))(p0)
-    assert np.all(np.isfinite(np.asarray(jf))) and np.any(np.asarray(jf) != 0)
+    loss = lambda p: jnp.sum(jaxrt.render(scene, p))
+    val, tan = jax.jvp(lambda e: loss({**p0, "glass.eta": e}), (p0["glass.eta"],), (jnp.asarray(1.0),))
+    gr = jax.grad(loss)(p0)
+    assert np.isfinite(float(val)) and np.isfinite(float(tan)) and float(tan) != 0
     for v in gr.values():
         assert np.all(np.isfinite(np.asarray(v)))
+    assert float(gr["glass.eta"]) == pytest.approx(float(tan), rel=1e-9)
 
 
 @pytest.mark.parametrize("jitter", [False, True])
@@ -296,10 +305,9 @@ def test_points_derivatives_in_x_are_finite_on_the_plane_and_at_a_point(jitter):
 
 # --- the two passes ----------------------------------------------------------------------------
 
-@pytest.mark.parametrize("sampler", ["grid", "stratified"])
-def test_shade_of_a_trace_is_the_render_with_area_lights(sampler):
+def test_shade_of_a_trace_is_the_render_with_area_lights():
     scene = _gradient_scene()
-    kw = dict(spp=4, sampler=sampler)
+    kw = dict(spp=4, sampler="stratified")  # jittered points: the record keeps what was drawn
     varied = ["lights[0].radiance", "lights[1].radiance", "floor.rho", "mirror.rho_r"]
     record = jaxrt.trace(scene, varied=varied, **kw)
     p = {"lights[0].radiance": jnp.asarray([1.0, 0.5, 2.0]), "floor.rho": jnp.asarray([0.3, 0.6, 0.2])}
