@@ -323,3 +323,26 @@ def test_a_scene_without_area_lights_records_no_emitters():
     scene = jaxrt.scene_from_dict(doc([FLOOR], [{"type": "point", "position": [0, 2, 0], "power": 10}]))
     record = jaxrt.trace(scene)
     assert record.blocks[0].frame.emitted is None
+
+
+# --- fitting -----------------------------------------------------------------------------------
+
+def test_radiance_is_constrained_positive_like_a_power():
+    import fitting
+    assert fitting.default_constraint("lights[0].radiance").describe() == "> 0"
+
+
+@pytest.mark.slow
+def test_fit_recovers_a_radiance_beside_a_floor_colour():
+    """``Le`` and the floor's ``rho`` are pinned apart by the emitter seen directly (``Le``
+    alone) and the lit floor (their product)."""
+    import fitting
+    d = doc([FLOOR, square(1.0, 0.6)], [{"type": "area", "shape": 1, "radiance": LE, "samples": 4}],
+            eye=(0, 0.3, 1.5), look_at=(0, 0.5, 0), width=8, height=6, fov=70)
+    scene = jaxrt.scene_from_dict(d)
+    target = jaxrt.render(scene)
+    res = fitting.fit(scene, target, ["lights[0].radiance", "floor.rho"],
+                      init={"lights[0].radiance": [1.5, 2.0, 1.0], "floor.rho": [0.5, 0.6, 0.3]})
+    assert res.success, res.result
+    np.testing.assert_allclose(res.recovered["lights[0].radiance"], LE, rtol=1e-6)
+    np.testing.assert_allclose(res.recovered["floor.rho"], RHO, rtol=1e-6)
