@@ -7,7 +7,8 @@ with many samples and deep recursion. Writes a Markdown table, a CSV and a Paret
 
 Knobs (``SWEEPS``): ``spp`` (with each sampler), ``depth``, ``precision``, ``fresnel``,
 ``branching``, ``specialization`` (the scene's program against the general one), ``accel``
-(each patch-search route, for scenes with triangles or quads), ``fit`` (the error of the
+(each patch-search route, for scenes with triangles or quads), ``samples`` (the points per face
+of the area lights, at the scene's spp and sampler, for scenes with area lights), ``fit`` (the error of the
 parameters recovered by a fit with a cheaper setting from a target that is the reference) and
 ``mitsuba`` (Mitsuba 3's ``llvm_ad_rgb`` on the same scene, where it can express it, at each
 spp: its time and its error against the same reference).
@@ -16,6 +17,7 @@ spp: its time and its error against the same reference).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import statistics
 import time
@@ -25,6 +27,7 @@ import jax
 import numpy as np
 
 from jaxrt import render
+from jaxrt.lights import REGISTRY, with_samples
 
 
 @dataclass
@@ -58,8 +61,8 @@ def reference(scene, *, spp: int = 256, max_depth: int = 10) -> np.ndarray:
         return np.asarray(render(scene, spp=spp, sampler=sampler, max_depth=max_depth, capacity=4.0), np.float64)
 
 
-SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization", "accel", "fit", "mitsuba")
-DEFAULT_SWEEPS = SWEEPS[:7]  # "fit" and "mitsuba" take longer: asked for by name
+SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization", "accel", "samples", "fit", "mitsuba")
+DEFAULT_SWEEPS = SWEEPS[:8]  # "fit" and "mitsuba" take longer: asked for by name
 
 
 def fit_parameters(scene) -> list[str]:
@@ -78,7 +81,8 @@ def fit_parameters(scene) -> list[str]:
 
 
 def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=3, spps=(1, 4, 16, 64),
-          depths=range(0, 9), base_spp=None, base_depth=None, progress=print, doc=None, base_dir=".") -> list[Row]:
+          depths=range(0, 9), base_spp=None, base_depth=None, progress=print, doc=None, base_dir=".",
+          samples=(1, 4, 16, 64)) -> list[Row]:
     """Measure each knob with the others at the scene's settings (or ``base_spp``/``base_depth``).
 
     ``doc``/``base_dir``: the scene's document and its folder, for the ``mitsuba`` knob."""
@@ -88,11 +92,11 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
     depth0 = scene.settings.max_depth if base_depth is None else base_depth
     rows: list[Row] = []
 
-    def run(knob, setting, x64=False, params=None, **kw):
+    def run(knob, setting, x64=False, params=None, on=None, **kw):
         kw.setdefault("spp", spp0)
         kw.setdefault("max_depth", depth0)
         with jax.enable_x64(x64):
-            img, c, t = _time(lambda: render(scene, params, **kw), repeats)
+            img, c, t = _time(lambda: render(scene if on is None else on, params, **kw), repeats)
         err = img - ref
         row = Row(knob, setting, c, t * 1e3, float(np.sqrt(np.mean(err**2))), float(np.abs(err).max()))
         rows.append(row)
@@ -136,6 +140,11 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
             if route == "brute" and scene.geometry.patches.count > 20_000:
                 continue  # hours at a million triangles
             run("accel", route, accel=route)
+    if "samples" in sweeps and any(k.resample is not None for k in map(REGISTRY.get, scene.lights.kinds)):
+        # the reference's stratified samples jitter the points in their cells: it converges to
+        # the lights' integral whatever the scene's points per face
+        for n in samples:
+            run("samples", f"{n} per face", on=dataclasses.replace(scene, lights=with_samples(scene.lights, n)))
     if "fit" in sweeps:
         rows += _fit_rows(scene, ref, spp0, depth0, spps, progress)
     if "mitsuba" in sweeps:

@@ -124,5 +124,13 @@ def emitted(lights: Lights, params, flags) -> V3:
     return out
 
 
+def with_samples(lights: Lights, samples: int) -> Lights:
+    """``lights`` with ``samples`` points per face on every light that has points per face
+    (area lights); the others as they are."""
+    arrays = tuple(kind.resample(arrays, samples) if kind.resample is not None else arrays
+                   for _, kind, arrays in _each(lights))
+    return Lights(arrays, lights.kinds, lights.paths)
+
+
 __all__ = ["Lights", "LightKind", "Points", "Sampling", "Faces", "REGISTRY", "PointLight", "DirectionalLight",
-           "AreaLight", "area_light", "parse", "shadowed", "directions", "emitters", "seen", "emitted"]
+           "AreaLight", "area_light", "parse", "with_samples", "shadowed", "directions", "emitters", "seen", "emitted"]

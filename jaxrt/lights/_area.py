@@ -126,4 +126,12 @@ def seen(light: AreaLight, hit, front):
     return mine if light.two_sided else mine & front
 
 
-KIND = LightKind("area", "radiance", parse, points, lambda light: None, seen)
+def resample(light: AreaLight, samples: int) -> AreaLight:
+    """``light`` with ``samples`` (a perfect square) points per face."""
+    if math.isqrt(samples) ** 2 != samples:
+        raise ValueError(f"samples must be a perfect square (n*n), got {samples}")
+    faces = Faces("", light.v0, light.e1, light.e2, light.quad, light.first, light.last)
+    return area_light(faces, samples, light.two_sided)
+
+
+KIND = LightKind("area", "radiance", parse, points, lambda light: None, seen, resample)

@@ -57,6 +57,9 @@ class LightKind(NamedTuple):
     # emitting side (``front``: the ray arrives from the side the hit's geometric normal points
     # to); None for lights that no ray sees
     seen: Optional[Callable] = None
+    # (arrays, samples) -> arrays: the light with ``samples`` points per face (kinds that have
+    # them; None for the others)
+    resample: Optional[Callable] = None
 
 
 class Faces(NamedTuple):
