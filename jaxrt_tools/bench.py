@@ -8,7 +8,8 @@ with many samples and deep recursion. Writes a Markdown table, a CSV and a Paret
 Knobs (``SWEEPS``): ``spp`` (with each sampler), ``depth``, ``precision``, ``fresnel``,
 ``branching``, ``specialization`` (the scene's program against the general one), ``accel``
 (each patch-search route, for scenes with triangles or quads), ``samples`` (the points per face
-of the area lights, at the scene's spp and sampler, for scenes with area lights), ``fit`` (the error of the
+of the area lights, at the scene's spp and sampler, for scenes with area lights; its error is
+against the same pixel samples with ``SAMPLES_REF`` points per face), ``fit`` (the error of the
 parameters recovered by a fit with a cheaper setting from a target that is the reference) and
 ``mitsuba`` (Mitsuba 3's ``llvm_ad_rgb`` on the same scene, where it can express it, at each
 spp: its time and its error against the same reference).
@@ -63,6 +64,7 @@ def reference(scene, *, spp: int = 256, max_depth: int = 10) -> np.ndarray:
 
 SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization", "accel", "samples", "fit", "mitsuba")
 DEFAULT_SWEEPS = SWEEPS[:8]  # "fit" and "mitsuba" take longer: asked for by name
+SAMPLES_REF = 1024  # the points per face of the ``samples`` knob's reference
 
 
 def fit_parameters(scene) -> list[str]:
@@ -92,12 +94,12 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
     depth0 = scene.settings.max_depth if base_depth is None else base_depth
     rows: list[Row] = []
 
-    def run(knob, setting, x64=False, params=None, on=None, **kw):
+    def run(knob, setting, x64=False, params=None, on=None, against=None, **kw):
         kw.setdefault("spp", spp0)
         kw.setdefault("max_depth", depth0)
         with jax.enable_x64(x64):
             img, c, t = _time(lambda: render(scene if on is None else on, params, **kw), repeats)
-        err = img - ref
+        err = img - (ref if against is None else against)
         row = Row(knob, setting, c, t * 1e3, float(np.sqrt(np.mean(err**2))), float(np.abs(err).max()))
         rows.append(row)
         if progress:
@@ -141,10 +143,14 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
                 continue  # hours at a million triangles
             run("accel", route, accel=route)
     if "samples" in sweeps and any(k.resample is not None for k in map(REGISTRY.get, scene.lights.kinds)):
-        # the reference's stratified samples jitter the points in their cells: it converges to
-        # the lights' integral whatever the scene's points per face
+        # against the same pixel samples with converged lights (float64, SAMPLES_REF points per
+        # face): the error of the lights' points alone, not the pixels' (an emitter's edges)
+        many = dataclasses.replace(scene, lights=with_samples(scene.lights, SAMPLES_REF))
+        with jax.enable_x64(True):
+            converged = np.asarray(render(many, spp=spp0, max_depth=depth0), np.float64)
         for n in samples:
-            run("samples", f"{n} per face", on=dataclasses.replace(scene, lights=with_samples(scene.lights, n)))
+            run("samples", f"{n} per face", on=dataclasses.replace(scene, lights=with_samples(scene.lights, n)),
+                against=converged)
     if "fit" in sweeps:
         rows += _fit_rows(scene, ref, spp0, depth0, spps, progress)
     if "mitsuba" in sweeps:

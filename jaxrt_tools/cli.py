@@ -16,9 +16,10 @@ def _parser():
     b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
     b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
     b.add_argument("--out", default="bench_out", help="folder for bench.md, bench.csv and pareto.png")
-    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization,accel",
-                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization, accel "
-                        "(the default), and fit (parameter error of fits with cheaper settings) and mitsuba "
+    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization,accel,samples",
+                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization, accel, "
+                        "samples (points per face of area lights) (the default), and fit (parameter error of fits "
+                        "with cheaper settings) and mitsuba "
                         "(Mitsuba 3 llvm_ad_rgb on the same scene), or all")
     b.add_argument("--size", help="override the camera size, WIDTHxHEIGHT (e.g. 160x120)")
     b.add_argument("--spps", default="1,4,16,64", help="samples per pixel to sweep")
