@@ -99,14 +99,13 @@ def local(plan, scene, at: Materials, params, frame) -> V3:
     for path, l, c, g in zip(scene.lights.paths, frame.light_l, fixed, frame.light_g):
         l = c if l is None else l
         li = scale(V3.of(params[path]), g)
-        points = jnp.ndim(g) > 1  # (N, K): K points per ray
+        points = jnp.ndim(g) > 1  # (N, K): K points per ray, each term summed over them
         each = _per_point if points else (lambda a: a)
-        term = V3(0.0, 0.0, 0.0)
+        total = (lambda t: t.map(lambda a: jnp.sum(a, axis=1))) if points else (lambda t: t)
         if plan.diffuse:
-            term = term + _shading.lambert(each(at.rho), li, each(frame.n), l)
+            out = out + total(_shading.lambert(each(at.rho), li, each(frame.n), l))
         if plan.phong:
-            term = term + _shading.phong(each(at.rho_s), each(at.p), li, each(frame.n), l, each(frame.v))
-        out = out + (term.map(lambda a: jnp.sum(a, axis=1)) if points else term)
+            out = out + total(_shading.phong(each(at.rho_s), each(at.p), li, each(frame.n), l, each(frame.v)))
     return out
 
 

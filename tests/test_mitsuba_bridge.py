@@ -304,3 +304,27 @@ def test_inexpressible_scenes_raise(change, field):
     doc.update(change)
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
         jm.to_mitsuba(doc)
+
+
+# ----------------------------------------------------------------------------- area lights
+
+
+def _lamp_doc(edges, **light):
+    """A camera under a unit quad at height 2, looking up at it; the quad an area light."""
+    cam = {"eye": [0.1, 0, 0.05], "look_at": [0.1, 2, 0.05], "up": [0, 0, 1], "fov": 20, "width": 5, "height": 5}
+    quad = {"type": "quad", "corner": [-0.5, 2, -0.5], "edge1": edges[0], "edge2": edges[1], "material": "lamp"}
+    return {"camera": cam, "materials": {"lamp": {}}, "shapes": [quad],
+            "lights": [{"type": "area", "shape": 0, "radiance": [2, 3, 1.5], **light}]}
+
+
+def test_area_light_is_an_area_emitter_seen_from_its_front_only():
+    front = jm.render(_lamp_doc(([1, 0, 0], [0, 0, 1])))  # cross(edge1, edge2) points down, to the camera
+    np.testing.assert_allclose(front, np.broadcast_to([2, 3, 1.5], front.shape), rtol=1e-6)
+    assert jm.render(_lamp_doc(([0, 0, 1], [1, 0, 0]))).max() == 0
+
+
+@pytest.mark.parametrize("light, field", [({"two_sided": True}, "lights[0].two_sided"),
+                                          ({"shape": 3}, "lights[0].shape"), ({"gain": 1}, "lights[0].gain")])
+def test_inexpressible_area_lights_raise(light, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
+        jm.to_mitsuba(_lamp_doc(([1, 0, 0], [0, 0, 1]), **light))
