@@ -75,7 +75,7 @@ SMALL = {
 }
 
 
-@pytest.mark.parametrize("kind", [k if k == "quad" else pytest.param(k, marks=pytest.mark.slow) for k in SMALL])
+@pytest.mark.parametrize("kind", SMALL)
 def test_small_far_emitter_at_its_foot_is_a_point_light_of_power_4_pi_le_a(kind):
     area = 0.03 * 0.03 / 2 if kind == "triangle" else 0.02 * 0.02  # each centred over the origin, facing down
     area_img = centre(img(doc([FLOOR, SMALL[kind]], [{"type": "area", "shape": 1, "radiance": LE}])))
@@ -205,7 +205,6 @@ def test_triangle_cells_are_spread_evenly_by_area():
     np.testing.assert_allclose([s.mean(), t.mean()], [1 / 3, 1 / 3], atol=2e-3)
 
 
-@pytest.mark.slow
 def test_jittered_samplers_agree_with_the_grid_statistically():
     d = doc([FLOOR, square(1.0, 1.5)], [{"type": "area", "shape": 1, "radiance": LE, "samples": 16}],
             eye=(0, 0.7, 2.5), width=8, height=6)
