@@ -215,6 +215,9 @@ def fit_command(args) -> int:
     extra = {"scenes": paths, "targets": list(args.target), "params": params}
     try:
         written = write_outputs(args.output, result, extra)
+        # the fitted scene's materials as MTL (every fit: the scene format's inverse illum table)
+        mtl = jaxrt.write_mtl(os.path.splitext(args.output)[0] + ".mtl", scenes, result.recovered)
+        written += [f for f in mtl if f not in written]
     except OSError as e:
         return _fail(f"cannot write the results: {e}")
     print("wrote " + ", ".join(written))
@@ -238,9 +241,9 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import jax
 
-    from jaxrt import _cache
+    import jaxrt
 
-    _cache.enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
+    jaxrt.enable_cache()  # compiled programs persist between runs (JAXRT_NO_CACHE=1: off)
 
     x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", not getattr(args, "x32", False))

@@ -17,16 +17,17 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _obj
 from ._errors import SceneError
 from ._texture import Texture, read_texture
 from ._validate import Reader, unit
 from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate, with_texcoords
-from .geometry._mesh import load_mesh
+from .geometry._mesh import load_mesh, mesh_geometry
 from .lights import Faces, Lights
 from .lights import parse as parse_lights
 
-from ._materials import COLOR_FIELDS, FRESNEL
+from ._materials import COLOR_FIELDS, FRESNEL, HIGHLIGHT
 from ._materials import FIELDS as MATERIAL_FIELDS
 SAMPLERS = ("center", "grid", "stratified", "random")
 # the texture coordinates of a patch's v0, v0 + e1, v0 + e2: a quad's (s, t), a triangle's default
@@ -95,6 +96,8 @@ class Scene(eqx.Module):
     file: Optional[str] = eqx.field(static=True, default=None)
     # the textured colour fields (their texels are the parameters ``name.field``, (H, W, 3))
     textures: tuple[Texture, ...] = eqx.field(static=True, default=())
+    # per material: its highlight model, "phong" or "blinn"
+    highlight: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -139,17 +142,18 @@ class _Loader:
             "ambient": r.color(doc.get("ambient", 0.0), "ambient"),
             "background": r.color(doc.get("background", 0.0), "background"),
         }
-        names, fresnel, textures = self.materials(doc.get("materials", {}), params)
+        objs, extra = self.obj_files(doc.get("shapes", []), doc.get("materials", {}))
+        names, fresnel, textures, highlight = self.materials(doc.get("materials", {}), params, extra)
         index = {name: i for i, name in enumerate(names)}
         spheres, planes, patches, points, faces = self.shapes(doc.get("shapes", []), index,
-                                                              {names[t.material] for t in textures})
+                                                              {names[t.material] for t in textures}, objs)
         lights = parse_lights(self.r, doc.get("lights", []), params, faces)
         points.append(np.asarray(camera.eye)[None])
         pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
         settings = self.settings(doc.get("render", {}), pts)
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
                      epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names,
-                     fresnel=fresnel, settings=settings, file=r.file, textures=textures)
+                     fresnel=fresnel, settings=settings, file=r.file, textures=textures, highlight=highlight)
 
     def camera(self, c: Any) -> Camera:
         r = self.r
@@ -191,20 +195,46 @@ class _Loader:
             epsilon = 2e-4 * scale * norm if scale > 0 else 1e-4
         return Settings(spp, sampler, seed, max_depth, epsilon)
 
-    def materials(self, mats: Any, params: dict) -> tuple[tuple[str, ...], tuple[str, ...], tuple[Texture, ...]]:
+    def obj_files(self, shapes: Any, mats: Any):
+        """The ``obj`` shapes' files read ahead of the materials (their MTL materials join the
+        scene's): ``({shape index: ObjShape}, [(name, material document), ...])``, the MTL
+        materials the scene does not define, in order of first use, and ``default`` where a face
+        needs it and the scene has none."""
+        r = self.r
+        if not isinstance(shapes, list):
+            return {}, []  # shapes() names the problem
+        own = {k for k in mats if isinstance(k, str) and not k.startswith("_")} if isinstance(mats, dict) else set()
+        objs, defined, default = {}, {}, False
+        for k, s in enumerate(shapes):
+            if not (isinstance(s, dict) and s.get("type") == "obj"):
+                continue
+            field = f"shapes[{k}]"
+            s = r.object(s, field, ("type", "file", "transform", "smooth", "light_samples"), required=("file",))
+            name = r.string(s["file"], f"{field}.file")
+            objs[k] = _obj.load_obj(os.path.join(self.base_dir, name), own, defined)
+            default |= _obj.uses_default(objs[k])
+        extra = [(name, _obj.material_doc(m)) for name, m in defined.items()]
+        if default and "default" not in own and "default" not in defined:
+            extra.append(("default", dict(_obj.DEFAULT_MATERIAL)))
+        return objs, extra
+
+    def materials(self, mats: Any, params: dict, extra=()):
+        """``(names, fresnel, textures, highlight)`` of the scene's materials, then of ``extra``
+        (``(name, document)`` pairs from MTL files: their names are never comments), their
+        parameters added to ``params``. A name may contain ``.`` (a parameter path's field is
+        what follows its last ``.``), not ``[`` or ``]``."""
         r = self.r
         if not isinstance(mats, dict):
             raise r.fail("materials", "expected an object from material names to materials")
-        names, fresnel, textures = [], [], []
-        for name, m in mats.items():
+        names, fresnel, textures, highlight = [], [], [], []
+        entries = [(name, m) for name, m in mats.items() if not (isinstance(name, str) and name.startswith("_"))]
+        for name, m in entries + list(extra):
             if not isinstance(name, str):
                 raise r.fail("materials", f"material names must be strings, got {name!r}")
-            if name.startswith("_"):
-                continue
             field = f"materials.{name}"
-            if not name or any(ch in name for ch in ".[]"):
-                raise r.fail(field, "a material name must be non-empty and contain no '.', '[' or ']'")
-            m = r.object(m, field, MATERIAL_FIELDS + ("fresnel",))
+            if not name or any(ch in name for ch in "[]"):
+                raise r.fail(field, "a material name must be non-empty and contain no '[' or ']'")
+            m = r.object(m, field, MATERIAL_FIELDS + ("fresnel", "highlight"))
             for key in COLOR_FIELDS:
                 value = m.get(key, 0.0)
                 if isinstance(value, dict):
@@ -216,14 +246,15 @@ class _Loader:
             params[f"{name}.eta"] = np.asarray(r.number(m.get("eta", 1.0), f"{field}.eta", gt=0))
             default = "exact" if "eta" in m else "none"
             fresnel.append(r.string(m.get("fresnel", default), f"{field}.fresnel", FRESNEL))
+            highlight.append(r.string(m.get("highlight", "phong"), f"{field}.highlight", HIGHLIGHT))
             names.append(name)
-        return tuple(names), tuple(fresnel), tuple(textures)
+        return tuple(names), tuple(fresnel), tuple(textures), tuple(highlight)
 
-    def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset()):
+    def shapes(self, shapes: Any, index: dict[str, int], textured: set = frozenset(), objs=None):
         """The shapes as arrays per kind, the points that bound them and, per shape, its faces
         (:class:`~jaxrt.lights.Faces`, for the area lights on it); ``textured``: the names of the
         textured materials (their shapes need texture coordinates, and the patches carry them
-        where any exists)."""
+        where any exists); ``objs``: the ``obj`` shapes' files, read (:meth:`obj_files`)."""
         r = self.r
         if not isinstance(shapes, list):
             raise r.fail("shapes", "expected a list of shapes")
@@ -237,6 +268,7 @@ class _Loader:
             "quad": ("corner", "edge1", "edge2"),
             "triangle": ("vertices",),
             "mesh": (),
+            "obj": (),
         }
         for k, s in enumerate(shapes):
             field = f"shapes[{k}]"
@@ -245,6 +277,11 @@ class _Loader:
             kind = r.string(s.get("type"), f"{field}.type", tuple(keys)) if "type" in s else None
             if kind is None:
                 raise r.fail(f"{field}.type", "missing required field")
+            if kind == "obj":
+                first = sum(len(a) for a in pat["quad"])
+                points += self._obj_patches(pat, (objs or {})[k], s, field, index, textured)
+                faces.append(Faces(kind, None, None, None, None, first, first))  # its emitters come from its MTL
+                continue
             allowed = ("type", "material") + keys[kind]
             if kind == "mesh":
                 allowed += ("file", "vertices", "faces", "transform", "smooth", "uv")
@@ -329,6 +366,33 @@ class _Loader:
                 patches = with_texcoords(patches, np.concatenate(pat["uv"]))
             patches = accelerate(patches)  # BVH and Embree key, built once here
         return spheres, planes, patches, points, faces
+
+    def _obj_patches(self, pat, obj, s, field, index, textured) -> list:
+        """An ``obj`` shape's faces as patches (the ``mesh`` machinery, per-face materials);
+        returns the corners of the bounding box of the vertices its faces use."""
+        r = self.r
+        if "light_samples" in s:
+            n = r.integer(s["light_samples"], f"{field}.light_samples", ge=1)
+            if math.isqrt(n) ** 2 != n:
+                raise r.fail(f"{field}.light_samples", f"must be a perfect square (n*n), got {n}")
+        mesh = obj.mesh
+        v, f, normals = mesh_geometry(mesh.v, mesh.faces, s, field, r)
+        zero = _obj.zero_area(v, f)
+        if zero.any():
+            _obj.warn_zero_area(mesh, zero)
+        local = obj.face_names()
+        mat = np.array([index.get(n, -1) for n in obj.names], np.int32)[local]  # "default" only where used
+        uv = np.zeros((len(f), 3, 2))
+        is_textured = np.array([n in textured for n in obj.names])[local]
+        if is_textured.any():
+            _obj.check_texcoords(mesh, is_textured, obj.names, local)
+        if mesh.vt is not None:
+            has = np.all(mesh.face_vt >= 0, axis=1)
+            uv[has] = mesh.vt[mesh.face_vt[has]]
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        self._add_patches(pat, a, b - a, c - a, normals, False, mat, uv)
+        used = v[np.unique(f)]  # the scene's size counts the vertices faces use
+        return [used.min(0), used.max(0)]
 
     @staticmethod
     def _add_patches(pat, v0, e1, e2, normals, quad, mat, uv):

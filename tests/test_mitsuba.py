@@ -420,3 +420,70 @@ def test_area_light_over_a_diffuse_scene(record_property):
     # (a t statistic of 15 degrees of freedom: 0.1% of values past 4, the channels of a pixel together)
     assert 0.5 < s["mean_z2"] < 2.0 and s["over_4_sigma"] <= 0.01 * z.size
     assert abs(s["mean_rel_diff"]) < 5 * s["mean_rel_noise"] + 1e-4
+
+
+# ----------------------------------------------------------------------------- (7) an OBJ + MTL scene
+
+
+def test_the_cornell_box_obj_with_its_lambert_materials(tmp_path, record_property):
+    """The original Cornell box (tests/data/cornell_box) as an ``obj`` shape, its MTL's Lambert
+    materials (``Kd``; the light object, an emitter, left out until area lights exist) under a
+    point light below the ceiling: direct light at depth 0, ambient 0. The bridge expands the
+    ``obj`` shape into one mesh per material (``jaxrt_tools.mitsuba.expand_obj``). Tolerances
+    as for the diffuse scene above: float32 against float64 away from the shadow edges of the
+    two boxes; a pixel whose shadow ray grazes an edge may differ by more."""
+    from jaxrt import _obj
+
+    folder = os.path.join(os.path.dirname(__file__), "data", "cornell_box")
+    for name in ("CornellBox-Original.obj", "CornellBox-Original.mtl"):
+        with open(os.path.join(folder, name), newline="") as f:
+            text = f.read()
+        with open(tmp_path / name, "w", newline="") as f:
+            f.write(text[: text.index("## Object light")] if name.endswith(".obj") else text)
+    path = str(tmp_path / "CornellBox-Original.obj")
+    doc = _obj.scene_around(path, width=64, height=48, materials=False)
+    doc["lights"] = [{"type": "point", "position": [0.05, 1.85, 0.1], "power": [30, 28, 26]}]
+    doc["render"] = {"spp": 1, "sampler": "center", "max_depth": 0}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=str(tmp_path))
+    p = b.max(-1)
+    dark = p == 0
+    lit = np.zeros_like(dark)
+    lit[1:] |= p[:-1] > 0
+    lit[:-1] |= p[1:] > 0
+    lit[:, 1:] |= p[:, :-1] > 0
+    lit[:, :-1] |= p[:, 1:] > 0
+    boundary = dark & lit
+    s = stats(a, b)
+    s["boundary_pixels"] = int(boundary.sum())
+    s["max_off_boundary"] = stats(a, b, ~boundary)["max"]
+    report(record_property, "cornell_obj", s)
+    assert a.max() > 0.1 and a[20, 12, 0] > 2 * a[20, 12, 1]  # lit; the left wall is red
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["max_off_boundary"] < 1e-4 * max(1.0, float(a.max()))
+
+
+def test_a_textured_obj_quad_from_map_kd(tmp_path, record_property):
+    """An OBJ quad (one polygon, fanned into two faces) with ``vt`` and an MTL material
+    ``map_Kd`` (random EXR texels, ``Kd`` as the scale), under a point and a directional light:
+    the bridge's per-corner ``uv`` against our patches' texture coordinates. Tolerances of the
+    textured scenes above."""
+    from jaxrt.io import save_image
+
+    save_image(tmp_path / "t.exr", np.random.default_rng(3).uniform(0.05, 0.95, (6, 8, 3)))
+    (tmp_path / "a.mtl").write_text("newmtl wood\nKd 1 0.9 0.8\nmap_Kd t.exr\nillum 1\n")
+    (tmp_path / "a.obj").write_text("mtllib a.mtl\nv -1.5 -0.55 -0.5\nv 0.5 -0.55 -0.5\nv 0.5 0.85 -0.5\n"
+                                    "v -1.5 0.85 -0.5\nvt 0 0\nvt 2 0\nvt 2 1.5\nvt 0 1.5\nusemtl wood\n"
+                                    "f 1/1 2/2 3/3 4/4\n")
+    doc = {"camera": {"eye": [0.2, 0.9, 2.2], "look_at": [0, 0.4, 0], "up": [0, 1, 0], "fov": 45,
+                      "width": 48, "height": 36},
+           "render": {"spp": 1, "sampler": "center", "max_depth": 0},
+           "shapes": [{"type": "obj", "file": "a.obj"}],
+           "lights": [{"type": "point", "position": [1.5, 3, 2.5], "power": 600},
+                      {"type": "directional", "direction": [-1, 2, 1.5], "irradiance": 0.8}]}
+    a, b = ours(doc, base_dir=tmp_path), mitsuba(doc, base_dir=str(tmp_path))
+    s = stats(a, b)
+    s["shape_pixels"] = int((b.max(-1) > 0).sum())
+    report(record_property, "texture_obj", s)
+    assert s["shape_pixels"] > 0.1 * s["pixels"]
+    assert s["over_1e-3"] <= 0.01 * s["pixels"]
+    assert s["rms"] < 2e-5

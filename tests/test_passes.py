@@ -26,7 +26,7 @@ DOC = {
         "glass": {"rho_r": 1, "rho_t": [1, 0.9, 0.8], "eta": 1.5},
         "wall": {"rho": {"texture": {"width": 4, "height": 3, "value": [0.3, 0.5, 0.7]}}},
         "shiny": {"rho": [0.2, 0.3, 0.6], "rho_s": 0.5, "p": 30, "rho_r": 0.1, "eta": 1.4},
-        "matte": {"rho": [0.7, 0.3, 0.2], "rho_s": 0.2, "p": 8},
+        "matte": {"rho": [0.7, 0.3, 0.2], "rho_s": 0.2, "p": 8, "highlight": "blinn"},
     },
     "shapes": [
         {"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
@@ -193,3 +193,11 @@ def test_the_record_s_size_is_stated_and_checked_before_allocating(monkeypatch):
     big = jaxrt.scene_from_dict({**DOC, "camera": {**DOC["camera"], "width": 1024, "height": 1024}}, base_dir=".")
     with pytest.raises(ValueError, match="bytes per camera sample"):
         jaxrt.trace(big, max_depth=3)
+
+
+def test_a_record_traced_in_tiles_shades_as_the_render_in_those_tiles():
+    scene = _scene()
+    record = jaxrt.trace(scene, varied=SHADING, tile=5)  # 12 rows: tiles of 5, 5 and 2 (padded)
+    assert record.rows == 5 and jax.tree.leaves(record.blocks)[0].shape[0] == 3
+    p = _moved(scene)
+    _close(jaxrt.shade(scene, record, p), jaxrt.render(scene, p, tile=5), 1e-12)
