@@ -46,7 +46,11 @@ Lights
     point: ``intensity = power / (4 pi)`` (Mitsuba's radiance is intensity / r^2, ours
     ``L_i = power / (4 pi r^2)``).  directional: Mitsuba's ``direction`` is the way
     light travels, ours points toward the light, so it is negated; ``irradiance`` as
-    is.  background -> ``constant`` emitter with ``radiance = background``.
+    is.  area (on a quad, triangle or mesh) -> an ``area`` emitter of ``radiance = Le``
+    attached to that shape (Mitsuba's is one-sided, emitting on the side of the normal, as
+    ours; ``two_sided`` is an error); Mitsuba integrates the emitter by sampling it, ours
+    sums ``samples`` points per face, so the two agree to Mitsuba's noise plus our
+    quadrature error.  background -> ``constant`` emitter with ``radiance = background``.
 OBJ + MTL
     An ``obj`` shape (flat shading only) becomes one inline ``mesh`` shape per material of its
     faces (:func:`expand_obj`): the faces' corners as its vertices (nothing merged, the
@@ -54,7 +58,8 @@ OBJ + MTL
     document's ``materials`` through the scene format's illum table and name rules, so they
     translate like any material (Lambert ``Kd`` as ``diffuse``; a highlight, Phong or Blinn,
     has no Mitsuba equivalent). An emitter (``Ke``) is an error, as it is for ours until area
-    lights exist.
+    lights exist; so is an area light in a document with ``obj`` shapes (the expansion moves
+    the shapes' indices).
 Shapes
     sphere -> ``sphere`` (outward normals, no ``flip_normals``); quad -> ``rectangle``
     whose ``to_world`` has columns ``(edge1/2, edge2/2, n, centre)``, so ``[-1, 1]^2``
@@ -130,6 +135,7 @@ _KEYS = {
     "transform": {"scale", "rotate", "translate", "matrix"},
     "point": {"position", "power"},
     "directional": {"direction", "irradiance"},
+    "area": {"shape", "radiance", "samples", "two_sided"},
 }
 
 
@@ -543,6 +549,20 @@ def _emitter(light, where):
             "irradiance": _spectrum(_rgb(light["irradiance"], f"{where}.irradiance"))}
 
 
+def _area_emitter(doc, light, where):
+    """``(shape key, emitter dict)`` of an area light: an ``area`` emitter for its shape."""
+    _check_keys(light, _KEYS["area"] | {"type"}, where)
+    shapes = doc.get("shapes", [])
+    k = light.get("shape")
+    if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < len(shapes):
+        raise ValueError(f"{where}.shape: expected the index of a shape, got {k!r}")
+    if shapes[k].get("type") not in ("quad", "triangle", "mesh"):
+        raise ValueError(f"{where}.shape: an area light needs a quad, a triangle or a mesh")
+    if light.get("two_sided", False):
+        raise ValueError(f"{where}.two_sided: Mitsuba's area emitter is one-sided")
+    return f"shape_{k}", {"type": "area", "radiance": _spectrum(_rgb(light["radiance"], f"{where}.radiance"))}
+
+
 # ----------------------------------------------------------------------------- OBJ + MTL
 
 
@@ -554,6 +574,9 @@ def expand_obj(doc, base_dir="."):
     shapes = doc.get("shapes", [])
     if not any(isinstance(s, dict) and s.get("type") == "obj" for s in shapes):
         return doc
+    for i, light in enumerate(doc.get("lights", [])):
+        if isinstance(light, dict) and light.get("type") == "area":
+            raise ValueError(f"lights[{i}].shape: area lights beside obj shapes are not translated")
     from jaxrt import _obj
 
     mats = dict(doc.get("materials", {}))
@@ -676,7 +699,13 @@ def to_mitsuba(doc, *, base_dir=".", integrator=None, max_depth=None, spp=None, 
         scene["integrator"] = {"type": "path", "max_depth": m, "rr_depth": m + 1}
     scene.update(shapes)
     for i, light in enumerate(doc.get("lights", [])):
-        scene[f"light_{i}"] = _emitter(light, f"lights[{i}]")
+        if light.get("type") == "area":
+            key, emitter = _area_emitter(doc, light, f"lights[{i}]")
+            if "emitter" in scene[key]:
+                raise ValueError(f"lights[{i}].shape: a second area light on one shape")
+            scene[key]["emitter"] = emitter
+        else:
+            scene[f"light_{i}"] = _emitter(light, f"lights[{i}]")
     if any(background):
         scene["background"] = {"type": "constant", "radiance": _spectrum(background)}
     return scene
@@ -689,7 +718,8 @@ def passes(doc, **kwargs) -> list:
     evaluated exactly by one emitter sample), plus, for a non-zero background, one
     scene with no lights in which every diffuse ``rho`` is 0 (the environment then only
     reaches the image through camera misses and mirror/glass paths, as in ours).  Light
-    passes are skipped when no shape is diffuse (they would be black).  Keyword
+    passes are skipped when no shape is diffuse (they would be black), except area lights'
+    (an emitter is also seen directly).  Keyword
     arguments as for :func:`to_mitsuba`; the integrator is resolved once, on ``doc``.
     """
     doc = expand_obj(doc, kwargs.get("base_dir", "."))
@@ -698,8 +728,9 @@ def passes(doc, **kwargs) -> list:
                                                       kwargs.get("max_depth"))
     kwargs["max_depth"] = depth
     out = []
-    if any(_is_diffuse(m) for _, m in _used_materials(doc)):
-        for light in doc.get("lights", []):
+    diffuse = any(_is_diffuse(m) for _, m in _used_materials(doc))
+    for light in doc.get("lights", []):
+        if diffuse or light.get("type") == "area":
             out.append(to_mitsuba(dict(doc, lights=[light], background=0), **kwargs))
     if any(_rgb(doc.get("background", 0), "background")):
         black = copy.deepcopy(doc)
