@@ -28,6 +28,7 @@ Errors are :class:`ObjError` (a :class:`~jaxrt.SceneError`) whose message is one
 
 from __future__ import annotations
 
+
 import math
 import os
 import re
@@ -500,6 +501,7 @@ class ObjShape:
 
     mesh: ObjMesh
     names: list
+    emits: dict = field(default_factory=dict)  # name -> Ke, for each emissive material
 
     def face_names(self) -> np.ndarray:
         """The index into ``names`` of each face."""
@@ -513,7 +515,8 @@ def load_obj(path: str, own, defined: dict) -> ObjShape:
     shapes, to which this file's new materials are added, in order of first use), then the
     ``mtllib`` files in order; a name defined nowhere (with a warning), and the faces before any
     ``usemtl``, get ``"default"``. An emissive material (``Ke`` > 0, even where the scene
-    overrides it) is an error until area lights exist; ``d < 1`` or ``Tr > 0`` a warning."""
+    overrides it) is recorded in ``emits`` (its faces become an area light); ``d < 1`` or
+    ``Tr > 0`` a warning."""
     if not os.path.isfile(path):
         raise ObjError(path, None, "OBJ file not found")
     mesh = read_obj(path)
@@ -525,7 +528,7 @@ def load_obj(path: str, own, defined: dict) -> ObjShape:
         for name, m in read_mtl(lib).items():
             libs.setdefault(name, m)
     used = set(np.unique(mesh.face_usemtl).tolist())
-    names = []
+    names, emits = [], {}
     for k, (name, line) in enumerate(mesh.usemtl):
         if k not in used:  # no face follows it
             names.append("default")
@@ -535,15 +538,14 @@ def load_obj(path: str, own, defined: dict) -> ObjShape:
             _warn(path, line, f"usemtl {name!r}: no mtllib file defines it, nor the scene; its faces get 'default'")
             name = "default"
         elif m is not None:
-            if emission(m) is not None:
-                raise ObjError(m.file, m.line_of("Ke"), f"emissive material {name!r}: area lights are not "
-                                                        "supported yet")
+            if emission(m) is not None:  # an area light, also where the scene overrides the material
+                emits[name] = emission(m)
             if name not in own and name not in defined:
                 defined[name] = m
                 check_dissolve(m)
         names.append(name)
     names.append("default")
-    return ObjShape(mesh, names)
+    return ObjShape(mesh, names, emits)
 
 
 def uses_default(shape: ObjShape) -> bool:
@@ -663,7 +665,7 @@ def _file_name(text: str) -> str:
     return re.sub(r"[^\w.+-]", "_", text)
 
 
-def material_mtl(name: str, f: dict, fresnel: str, highlight: str, textures: dict) -> tuple[list[str], dict]:
+def material_mtl(name: str, f: dict, fresnel: str, highlight: str, textures: dict, ke=None) -> tuple[list[str], dict]:
     """One material as MTL lines (``newmtl`` first) through the inverse of the illum table, and
     the textures to write (``{field: (file name, texels)}``). ``f``: the fields' values
     (colours (3,), a textured field its texels (H, W, 3)); ``textures``: ``{field: (scale,
@@ -720,6 +722,8 @@ def material_mtl(name: str, f: dict, fresnel: str, highlight: str, textures: dic
         lines.append(f"Ni {_num(eta)}")
     elif eta != 1:
         lost.append(f"eta {_num(eta)} (only illum 6 and 7 refract with Ni)")
+    if ke is not None:  # the radiance of the area light its faces make
+        lines.append(f"Ke {_rgb(ke)}")
     lines.append(f"illum {illum}")
     head = [f"newmtl {name}"] + [f"# lost: {x}" for x in lost]
     return head + lines, out_tex
@@ -730,7 +734,8 @@ def write_mtl(path, scene, params=None) -> list[str]:
     scene's first) as the MTL file ``path``, ``params`` applied (paths as :func:`jaxrt.render`
     takes them: fitted values, say), through the inverse of the scene format's illum table:
     ``Kd = rho``, ``Ks = rho_s`` (``rho_r`` from illum 3 on), ``Ns = p``, ``Ni = eta``,
-    ``Tf = rho_t / (1 - Ks)``, ``illum`` from the terms present; a textured ``rho`` or
+    ``Tf = rho_t / (1 - Ks)``, ``Ke`` the radiance of the area light an emissive material's faces
+    make (``lights[i].radiance``, fitted or not), ``illum`` from the terms present; a textured ``rho`` or
     ``rho_s`` as ``map_Kd``/``map_Ks`` naming an EXR of its texels written beside the MTL
     (``STEM.NAME.FIELD.exr``), its scale as ``Kd``/``Ks``; what the table cannot express (a
     mirror whose ``rho_r`` differs from ``rho_s``, a Phong highlight, Schlick's Fresnel, ...)
@@ -753,7 +758,8 @@ def write_mtl(path, scene, params=None) -> list[str]:
             seen.add(name)
             tex = {t.field: (t.scale, _file_name(f"{stem}.{name}.{t.field}.exr")) for t in sc.textures if t.material == i}
             fields = {k: values[f"{name}.{k}"] for k in ("rho", "rho_s", "p", "rho_r", "rho_t", "eta")}
-            lines, out = material_mtl(name, fields, sc.fresnel[i], highlight[i], tex)
+            ke = next((values[p] for p, m in sc.emitters if m == name), None)
+            lines, out = material_mtl(name, fields, sc.fresnel[i], highlight[i], tex, ke)
             blocks.append("\n".join(lines))
             images += [(os.path.join(folder, file), texels) for file, texels in out.values()]
     text = "# jaxrt materials: the scene format's illum table, inverted\n\n" + "\n\n".join(blocks) + "\n"

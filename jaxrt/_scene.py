@@ -25,6 +25,7 @@ from .geometry import Geometry, Patches, Planes, Spheres
 from .geometry._patch import accelerate, with_texcoords
 from .geometry._mesh import load_mesh, mesh_geometry
 from .lights import Faces, Lights
+from .lights._area import DEFAULT_SAMPLES, area_light
 from .lights import parse as parse_lights
 
 from ._materials import COLOR_FIELDS, FRESNEL, HIGHLIGHT
@@ -98,6 +99,8 @@ class Scene(eqx.Module):
     textures: tuple[Texture, ...] = eqx.field(static=True, default=())
     # per material: its highlight model, "phong" or "blinn"
     highlight: tuple[str, ...] = eqx.field(static=True, default=())
+    # the area lights of the obj shapes' emissive materials: (the light's radiance path, the material)
+    emitters: tuple[tuple[str, str], ...] = eqx.field(static=True, default=())
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
@@ -128,6 +131,7 @@ class _Loader:
     def __init__(self, file: str | None, base_dir: str):
         self.r = Reader(file)
         self.base_dir = base_dir
+        self.emitters: list = []  # (AreaLight, Ke) of the obj shapes' emissive materials, in order
 
     def scene(self, doc: Any) -> Scene:
         r = self.r
@@ -148,12 +152,19 @@ class _Loader:
         spheres, planes, patches, points, faces = self.shapes(doc.get("shapes", []), index,
                                                               {names[t.material] for t in textures}, objs)
         lights = parse_lights(self.r, doc.get("lights", []), params, faces)
+        if self.emitters:  # the obj shapes' Ke emitters, after the scene's own lights
+            paths = tuple(f"lights[{lights.count + k}].radiance" for k in range(len(self.emitters)))
+            params.update({p: ke for p, (_, ke, _) in zip(paths, self.emitters)})
+            lights = Lights(lights.arrays + tuple(light for light, _, _ in self.emitters),
+                            lights.kinds + ("area",) * len(paths), lights.paths + paths)
         points.append(np.asarray(camera.eye)[None])
         pts = np.concatenate([np.reshape(p, (-1, 3)) for p in points])
         settings = self.settings(doc.get("render", {}), pts)
         return Scene(camera=camera, geometry=Geometry(spheres, planes, patches), lights=lights, params=params,
                      epsilon=np.asarray(settings.epsilon), far=np.asarray(far_limit(pts)), materials=names,
-                     fresnel=fresnel, settings=settings, file=r.file, textures=textures, highlight=highlight)
+                     fresnel=fresnel, settings=settings, file=r.file, textures=textures, highlight=highlight,
+                     emitters=tuple((p, name) for p, (_, _, name) in zip(lights.paths[lights.count - len(self.emitters):],
+                                                                        self.emitters)))
 
     def camera(self, c: Any) -> Camera:
         r = self.r
@@ -389,8 +400,23 @@ class _Loader:
         if mesh.vt is not None:
             has = np.all(mesh.face_vt >= 0, axis=1)
             uv[has] = mesh.vt[mesh.face_vt[has]]
+        # each emissive material's faces in one run (by its first face), the others after them, so
+        # that an area light's patches are a range of the scene's
+        names = [obj.names[i] for i in local]
+        emitters = list(dict.fromkeys(n for n in names if n in obj.emits))
+        order = np.argsort(np.array([emitters.index(n) if n in obj.emits else len(emitters) for n in names]),
+                           kind="stable")
+        f, normals, mat, uv = f[order], normals[order], mat[order], uv[order]
         a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        first = sum(len(q) for q in pat["quad"])
         self._add_patches(pat, a, b - a, c - a, normals, False, mat, uv)
+        samples = s.get("light_samples", DEFAULT_SAMPLES)
+        for name in emitters:  # one area light per emissive material, by its first face
+            run = np.flatnonzero(np.array([names[i] for i in order]) == name)
+            lo, hi = int(run[0]), int(run[-1]) + 1
+            faces = Faces("obj", a[lo:hi], (b - a)[lo:hi], (c - a)[lo:hi], np.zeros(hi - lo, bool), first + lo,
+                          first + hi)
+            self.emitters.append((area_light(faces, samples), np.asarray(obj.emits[name], np.float64), name))
         used = v[np.unique(f)]  # the scene's size counts the vertices faces use
         return [used.min(0), used.max(0)]
 

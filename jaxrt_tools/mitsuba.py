@@ -57,8 +57,8 @@ OBJ + MTL
     ``vt`` per corner as its ``uv``), the shape's ``transform``; its MTL materials join the
     document's ``materials`` through the scene format's illum table and name rules, so they
     translate like any material (Lambert ``Kd`` as ``diffuse``; a highlight, Phong or Blinn,
-    has no Mitsuba equivalent). An emitter (``Ke``) is an error, as it is for ours until area
-    lights exist; so is an area light in a document with ``obj`` shapes (the expansion moves
+    has no Mitsuba equivalent). An emitter (``Ke``) becomes an area light on its material's mesh;
+    an area light of the document beside ``obj`` shapes is an error (the expansion moves
     the shapes' indices).
 Shapes
     sphere -> ``sphere`` (outward normals, no ``flip_normals``); quad -> ``rectangle``
@@ -581,7 +581,7 @@ def expand_obj(doc, base_dir="."):
 
     mats = dict(doc.get("materials", {}))
     own = {k for k in mats if not k.startswith("_")}
-    defined, out = {}, []
+    defined, out, emitters = {}, [], []
     for i, s in enumerate(shapes):
         if s.get("type") != "obj":
             out.append(s)
@@ -593,6 +593,16 @@ def expand_obj(doc, base_dir="."):
                              "whole file's)")
         obj = _obj.load_obj(os.path.join(base_dir, s["file"]), own, defined)
         mesh, which = obj.mesh, obj.face_names()
+        # its Ke emitters: an area light on each emissive material's mesh, in the order of their
+        # first faces (as the loader appends them)
+        by_first = [obj.names[k] for k in dict.fromkeys(which.tolist())]
+        shape_of = {}
+        for k in np.unique(which).tolist():
+            shape_of[obj.names[k]] = len(out) + len(shape_of)
+        for name in by_first:
+            if name in obj.emits:
+                emitters.append({"type": "area", "shape": shape_of[name], "radiance": list(obj.emits[name]),
+                                 "samples": s.get("light_samples", 16)})
         for k in np.unique(which).tolist():
             faces = mesh.faces[which == k]
             m = {"type": "mesh", "vertices": mesh.v[faces].reshape(-1, 3).tolist(),
@@ -610,7 +620,7 @@ def expand_obj(doc, base_dir="."):
         for key in ("rho", "rho_s"):  # texture paths are absolute: they resolve against any base_dir
             if isinstance(mats[name].get(key), dict):
                 mats[name][key] = dict(mats[name][key])
-    return dict(doc, shapes=out, materials=mats)
+    return dict(doc, shapes=out, materials=mats, lights=list(doc.get("lights", [])) + emitters)
 
 
 # ----------------------------------------------------------------------------- public API

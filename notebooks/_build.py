@@ -829,12 +829,27 @@ exponent and `illum` lines), only the fitted wall's numbers can differ, by the f
 folder = tempfile.mkdtemp()
 out = os.path.join(folder, "fitted.mtl")
 jaxrt.write_mtl(out, scene, result.recovered)
-keep = ("newmtl", "Kd", "Ke", "Ns", "illum")
-def lines(path):
+
+def statements(path):
+    """{(material, statement): numbers} of an MTL file (comments dropped)."""
+    out, name = {}, None
     with open(path) as f:
-        return [" ".join(l.split("#")[0].split()) for l in f if l.strip().startswith(keep)]
-print("\\n".join(difflib.unified_diff(lines(BOX[:-4] + ".mtl"), lines(out), "CornellBox-Original.mtl", "fitted.mtl",
-                                    lineterm="", n=0)) or "no difference")'''),
+        for line in f:
+            words = line.split("#")[0].split()
+            if words[:1] == ["newmtl"]:
+                name = words[1]
+            elif words and name and words[0] in ("Kd", "Ke", "Ns", "illum"):  # what these materials use
+                out[name, words[0]] = np.array(words[1:], float)
+    return out
+
+old, new = statements(BOX[:-4] + ".mtl"), statements(out)
+for key in sorted(set(old) | set(new)):
+    a, b = old.get(key), new.get(key)
+    a = np.zeros_like(b) if a is None else a  # a statement left out is its default, 0
+    b = np.zeros_like(a) if b is None else b
+    if not np.allclose(a, b, rtol=1e-6, atol=0):
+        print(f"{key[0]:10s} {key[1]:5s} original {a}  fitted {b}")
+'''),
 ]
 
 

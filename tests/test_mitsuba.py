@@ -462,6 +462,39 @@ def test_the_cornell_box_obj_with_its_lambert_materials(tmp_path, record_propert
     assert s["max_off_boundary"] < 1e-4 * max(1.0, float(a.max()))
 
 
+def test_the_cornell_box_obj_under_its_own_emitter(record_property):
+    """The original Cornell box as it was found, lit by its MTL's emitter (the ``light`` object's
+    ``Ke 17 12 4``: an area light of 256 points per face here) with its Lambert materials: direct
+    light at depth 0, ambient 0, against Mitsuba's area emitter on the same triangles (the bridge
+    expands the ``obj`` shape). As in the area-light check above, Mitsuba rendered with 16 seeds
+    and the differences set against its noise: the image means agree within it (measured: 3.8e-5
+    relative, against a noise of 6.4e-5), pixels to a few of its standard errors (mean square
+    3.6, 6.2% of values past 4: the boxes' soft shadows, which 256 fixed points per face make a
+    quadrature whose error runs alike across a penumbra, against a noise estimate from 16
+    seeds; the largest difference 2.4e-3, 2% of its pixel)."""
+    from jaxrt import _obj
+
+    folder = os.path.join(os.path.dirname(__file__), "data", "cornell_box")
+    doc = _obj.scene_around(os.path.join(folder, "CornellBox-Original.obj"), width=32, height=24, materials=False)
+    doc["shapes"][0]["light_samples"] = 256
+    doc["render"] = {"spp": 64, "sampler": "grid", "max_depth": 0}
+    a = ours(doc, base_dir=folder)
+    seeds = np.stack([mitsuba(doc, base_dir=folder, seed=s) for s in range(16)])
+    b = seeds.mean(0)
+    se = seeds.std(0, ddof=1) / math.sqrt(len(seeds))
+    noisy = se > 1e-6
+    z = (a - b)[noisy] / se[noisy]
+    s = stats(a, b)
+    s["mean_z2"] = float(np.mean(z ** 2))
+    s["over_4_sigma"] = int(np.sum(np.abs(z) > 4))
+    s["mean_rel_diff"] = float(a.mean() / b.mean() - 1)
+    s["mean_rel_noise"] = float(np.sqrt(np.sum(se ** 2)) / se.size / b.mean())
+    report(record_property, "cornell_emitter", s)
+    assert a.max() > 5 and noisy.sum() > 0.5 * a.size  # the panel seen, the box lit
+    assert 0.3 < s["mean_z2"] < 5.0 and s["over_4_sigma"] <= 0.08 * z.size and s["max"] < 5e-3
+    assert abs(s["mean_rel_diff"]) < 5 * s["mean_rel_noise"]
+
+
 def test_a_textured_obj_quad_from_map_kd(tmp_path, record_property):
     """An OBJ quad (one polygon, fanned into two faces) with ``vt`` and an MTL material
     ``map_Kd`` (random EXR texels, ``Kd`` as the scale), under a point and a directional light:

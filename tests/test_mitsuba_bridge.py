@@ -352,6 +352,6 @@ def test_an_obj_shape_becomes_one_mesh_per_material(tmp_path):
     assert jm.expand_obj(out, str(tmp_path)) is out  # nothing left to expand
     with pytest.raises(ValueError, match=r"shapes\[0\]\.smooth"):
         jm.expand_obj(dict(doc, shapes=[{"type": "obj", "file": "a.obj", "smooth": True}]), str(tmp_path))
-    (tmp_path / "a.mtl").write_text("newmtl red\nKe 1 1 1\n")
-    with pytest.raises(ValueError, match=r"a\.mtl:2: emissive material 'red'"):
-        jm.expand_obj(doc, str(tmp_path))
+    (tmp_path / "a.mtl").write_text("newmtl red\nKe 1 1 1\n")  # an emitter: an area light on its mesh
+    lit = jm.expand_obj(doc, str(tmp_path))
+    assert lit["lights"][-1] == {"type": "area", "shape": 0, "radiance": [1.0, 1.0, 1.0], "samples": 16}

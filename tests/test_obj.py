@@ -312,12 +312,16 @@ def test_load_scene_of_a_json_file_with_an_obj_shape(tmp_path):
 # --- emitters ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("override", [False, True])
-def test_an_emissive_material_is_an_error_until_area_lights_exist(tmp_path, override):
+def test_an_emissive_material_is_an_area_light_after_the_scene_s_own(tmp_path, override):
+    """``Ke`` makes a material's faces an area light (also where the scene overrides the material),
+    appended after the scene's own lights, its radiance a parameter; an emitter used by no face
+    is none."""
     write(tmp_path, "a.mtl", "newmtl lamp\nKd 0.5\nKe 17 12 4\nnewmtl unused\nKe 1 1 1\n")
     write(tmp_path, "a.obj", "mtllib a.mtl\n" + SQUARE + "usemtl lamp\nf 1 2 3\n")
-    with pytest.raises(jaxrt.SceneError, match=r"a\.mtl:3: emissive material 'lamp': area lights are not "
-                                               r"supported yet$"):
-        load(tmp_path, materials={"lamp": {"rho": 0.1}} if override else None)
+    s = load(tmp_path, materials={"lamp": {"rho": 0.1}} if override else None)
+    assert s.lights.kinds[-1] == "area" and s.lights.paths[-1] == f"lights[{s.lights.count - 1}].radiance"
+    np.testing.assert_array_equal(jaxrt.parameters(s)[s.lights.paths[-1]], [17, 12, 4])
+    assert s.lights.kinds.count("area") == 1
 
 
 def test_ke_zero_is_not_an_emitter(tmp_path):
@@ -714,11 +718,16 @@ def test_the_cornell_box_mtl_as_found():
     assert mats["light"].get("Ke") == (17.0, 12.0, 4.0) and _obj.emission(mats["floor"]) is None
 
 
-def test_the_cornell_box_light_is_refused_by_name():
-    doc = scene_doc([{"type": "obj", "file": "CornellBox-Original.obj"}])
-    with pytest.raises(jaxrt.SceneError, match=r"CornellBox-Original\.mtl:88: emissive material 'light': area "
-                                               r"lights are not supported yet$"):
-        jaxrt.scene_from_dict(doc, base_dir=CORNELL)
+def test_the_cornell_box_is_lit_by_its_own_ceiling_panel():
+    doc = _obj.scene_around(os.path.join(CORNELL, "CornellBox-Original.obj"), width=16, height=12, materials=False)
+    assert doc["lights"] == []  # its Ke is the light
+    doc["render"] = {"spp": 1, "max_depth": 0}
+    s = jaxrt.scene_from_dict(doc, base_dir=CORNELL)
+    assert s.lights.paths == ("lights[0].radiance",)
+    np.testing.assert_array_equal(jaxrt.parameters(s)["lights[0].radiance"], [17, 12, 4])
+    image = np.asarray(jaxrt.render(s))
+    left, right = image[6, 3], image[6, 12]
+    assert left[0] > 2 * left[1] and right[1] > 2 * right[0], (left, right)  # red left, green right, lit
 
 
 def test_the_cornell_box_without_its_light_renders_red_left_and_green_right(tmp_path):
