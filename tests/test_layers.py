@@ -85,3 +85,31 @@ def test_no_module_but_the_tricks_names_jax_internals_in_its_code():
                         and "jax._src" in node.value):
                     found.append(f"{path}:{node.lineno} names {node.value!r}")
     assert not found, "\n".join(found)
+
+
+def test_fitting_uses_jaxrt_s_public_api_and_has_no_import_circle():
+    """``fitting`` names no private module of ``jaxrt`` (``jaxrt._x``, ``from jaxrt import _x``),
+    and its own modules import one another without a circle (lazy imports inside functions
+    included)."""
+    private, graph = [], {}
+    for path, tree in modules("fitting"):
+        mod = os.path.splitext(os.path.basename(path))[0]
+        graph[mod] = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                parts = node.module.split(".")
+                if parts[0] == "jaxrt" and (any(p.startswith("_") for p in parts[1:])
+                                            or any(a.name.startswith("_") for a in node.names)):
+                    private.append(f"{path}:{node.lineno}")
+            elif isinstance(node, ast.Import):
+                private += [f"{path}:{node.lineno}" for a in node.names
+                            if a.name.startswith("jaxrt.") and "._" in a.name]
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                graph[mod] |= {node.module} if node.module else {a.name for a in node.names}
+    assert not private, "private jaxrt imports: " + ", ".join(private)
+
+    def reaches(a, b, seen=()):
+        return any(n == b or (n not in seen and reaches(n, b, seen + (n,))) for n in graph.get(a, ()))
+
+    circles = sorted(m for m in graph if reaches(m, m))
+    assert not circles, f"import circles through {circles}"
