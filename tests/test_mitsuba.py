@@ -427,7 +427,7 @@ def test_area_light_over_a_diffuse_scene(record_property):
 
 def test_the_cornell_box_obj_with_its_lambert_materials(tmp_path, record_property):
     """The original Cornell box (tests/data/cornell_box) as an ``obj`` shape, its MTL's Lambert
-    materials (``Kd``; the light object, an emitter, left out until area lights exist) under a
+    materials (``Kd``; the light object left out: the next test has it) under a
     point light below the ceiling: direct light at depth 0, ambient 0. The bridge expands the
     ``obj`` shape into one mesh per material (``jaxrt_tools.mitsuba.expand_obj``). Tolerances
     as for the diffuse scene above: float32 against float64 away from the shadow edges of the
