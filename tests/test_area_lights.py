@@ -304,6 +304,7 @@ def test_points_derivatives_in_x_are_finite_on_the_plane_and_at_a_point(jitter):
 
 # --- the two passes ----------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_shade_of_a_trace_is_the_render_with_area_lights():
     scene = _gradient_scene()
     kw = dict(spp=4, sampler="stratified")  # jittered points: the record keeps what was drawn

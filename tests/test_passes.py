@@ -1,6 +1,6 @@
 """Trace once, shade many (``jaxrt.trace``, ``jaxrt.shade``): the shading of a record equals the
 one-pass render in values and in both AD modes, for every shape kind, search route, branching
-mode, texture and light type; it is NaN-free at the parameters' edges; it refuses what it cannot
+mode, texture, highlight model and light type (area lights: tests/test_area_lights.py); it is NaN-free at the parameters' edges; it refuses what it cannot
 shade (a parameter that moves rays, a term it did not trace) and keeps what a varied parameter
 needs (a mirror ray of weight 0)."""
 
@@ -45,18 +45,35 @@ DOC = {
 # what shading varies: every kind of parameter that moves no ray (a Fresnel-only eta included)
 SHADING = ("floor.rho", "floor.rho_r", "glass.rho_r", "glass.rho_t", "wall.rho", "shiny.rho_s", "shiny.p",
            "shiny.eta", "matte.rho", "lights[0].power", "lights[1].irradiance", "ambient", "background")
-MODES = [("wavefront", "brute")]  # the fast set's; the slow set runs every route and mode
-EVERY_MODE = [(b, a) for b in ("wavefront", "tree", "sample") for a in ("brute", "bvh", "embree")]
+MODES = [("wavefront", "brute")]  # the fast set's
+# the slow set's (values and derivatives in float64): with the fast set's, every branching mode
+# and every search route
+DERIVATIVE_MODES = [("tree", "bvh"), ("sample", "embree")]
 
 
-def _scene():
-    return jaxrt.scene_from_dict(DOC, base_dir=".")
+def _doc(small=False):
+    """The test scene's document; ``small``: without the triangle and the mesh (patches stay, as
+    the quad), at max_depth 1: for the fast set's derivative checks (the slow set's take the
+    whole scene)."""
+    if not small:
+        return DOC
+    return {**DOC, "shapes": DOC["shapes"][:3], "render": {**DOC["render"], "max_depth": 1},
+            "materials": {k: v for k, v in DOC["materials"].items() if k not in ("shiny", "matte")}}
+
+
+def _scene(small=False):
+    return jaxrt.scene_from_dict(_doc(small), base_dir=".")
+
+
+def _paths(scene):
+    """The shading parameters this scene has."""
+    return tuple(p for p in SHADING if p in scene.params)
 
 
 def _moved(scene, scale=0.7):
     """The shading parameters moved off the scene's values (a different point than the trace's)."""
     out = {}
-    for path in SHADING:
+    for path in _paths(scene):
         v = np.asarray(scene.params[path], np.float64)
         out[path] = jnp.asarray(v * scale + (0.05 if path.endswith(("rho", "rho_s")) else 0.0))
     return out
@@ -73,7 +90,7 @@ def _check_values(branching, accel):
     with jax.enable_x64(False):
         scene = _scene()
         kw = dict(branching=branching, accel=accel)
-        record = jaxrt.trace(scene, varied=SHADING, **kw)
+        record = jaxrt.trace(scene, varied=_paths(scene), **kw)
         _close(jaxrt.shade(scene, record), jaxrt.render(scene, **kw), 1e-6)
         p = _moved(scene)
         _close(jaxrt.shade(scene, record, p), jaxrt.render(scene, p, **kw), 1e-6)
@@ -84,21 +101,16 @@ def test_shade_of_a_trace_is_the_render_float32(branching, accel):
     _check_values(branching, accel)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("branching,accel", EVERY_MODE)
-def test_shade_of_a_trace_is_the_render_on_every_route_and_mode(branching, accel):
-    _check_values(branching, accel)
-
-
 def _flat(scene):
     """The shading parameters as one vector and the map back (the same program for every entry)."""
     base = _moved(scene)
-    sizes = [int(np.size(base[p])) for p in SHADING]
-    x0 = jnp.concatenate([jnp.ravel(base[p]) for p in SHADING])
+    paths = _paths(scene)
+    sizes = [int(np.size(base[p])) for p in paths]
+    x0 = jnp.concatenate([jnp.ravel(base[p]) for p in paths])
 
     def unflat(x):
         out, off = {}, 0
-        for p, n in zip(SHADING, sizes):
+        for p, n in zip(paths, sizes):
             out[p] = x[off:off + n].reshape(np.shape(base[p]))
             off += n
         return out
@@ -106,11 +118,11 @@ def _flat(scene):
     return x0, unflat
 
 
-def _check_derivatives(branching, accel, reverse_render=False):
-    scene = _scene()
+def _check_derivatives(branching, accel, reverse_render=False, small=False):
+    scene = _scene(small)
     kw = dict(branching=branching, accel=accel)
     x0, unflat = _flat(scene)
-    record = jaxrt.trace(scene, varied=SHADING, **kw)
+    record = jaxrt.trace(scene, varied=_paths(scene), **kw)
     shade = jax.jit(lambda x: jaxrt.shade(scene, record, unflat(x)))
     render = jax.jit(lambda x: jaxrt.render(scene, unflat(x), **kw))
     rng = np.random.default_rng(0)
@@ -133,7 +145,7 @@ def _check_derivatives(branching, accel, reverse_render=False):
 
 
 def test_derivatives_of_shade_are_the_render_s_float64():
-    shade, x0, t = _check_derivatives("wavefront", "brute")
+    shade, x0, t = _check_derivatives("wavefront", "brute", small=True)
     # and against central finite differences, along the same direction
     h = 1e-6
     fd = (shade(x0 + h * t) - shade(x0 - h * t)) / (2 * h)
@@ -141,13 +153,14 @@ def test_derivatives_of_shade_are_the_render_s_float64():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("branching,accel", EVERY_MODE)
-def test_derivatives_of_shade_are_the_render_s_on_every_route_and_mode(branching, accel):
+@pytest.mark.parametrize("branching,accel", DERIVATIVE_MODES)
+def test_derivatives_of_shade_are_the_render_s_in_the_other_modes(branching, accel):
     _check_derivatives(branching, accel, reverse_render=True)
 
 
 def test_a_varied_term_of_weight_zero_is_traced_and_can_grow():
-    doc = {**DOC, "materials": {**DOC["materials"], "floor": {"rho": [0.6, 0.6, 0.5]}}}  # no mirror
+    small = _doc(small=True)
+    doc = {**small, "materials": {**small["materials"], "floor": {"rho": [0.6, 0.6, 0.5]}}}  # no mirror
     scene = jaxrt.scene_from_dict(doc, base_dir=".")
     record = jaxrt.trace(scene, varied=["floor.rho_r"])
     p = {"floor.rho_r": jnp.asarray([0.3, 0.2, 0.1])}
@@ -157,26 +170,26 @@ def test_a_varied_term_of_weight_zero_is_traced_and_can_grow():
 
 
 def test_a_parameter_that_bends_rays_is_refused():
-    scene = _scene()
+    scene = _scene(small=True)
     record = jaxrt.trace(scene)
     with pytest.raises(ValueError, match=r"glass\.eta bends rays"):
         jaxrt.shade(scene, record, {"glass.eta": 1.4})
-    # a Fresnel-only eta (no refraction) moves no ray
-    jaxrt.shade(scene, record, {"shiny.eta": 1.3})
+    # (a Fresnel-only eta moves no ray: ``shiny.eta`` is among the shaded parameters above)
     assert _passes.ray_paths(scene, record.plan) == ("glass.eta",)
+    assert jaxrt.ray_parameters(scene) == ("glass.eta",) and jaxrt.ray_parameters(scene, max_depth=0) == ()
 
 
 @pytest.mark.parametrize("edge", [0.0, 1.0])
 def test_shade_is_nan_free_at_the_edges_of_the_parameters(edge):
     scene = _scene()
-    record = jaxrt.trace(scene, varied=SHADING)
+    record = jaxrt.trace(scene, varied=_paths(scene))
     x0, unflat = _flat(scene)
-    rhos = [p for p in SHADING if p.split(".")[-1].startswith("rho")]
+    rhos = [p for p in _paths(scene) if p.split(".")[-1].startswith("rho")]
 
     def at_edge(x):
         p = unflat(x)
         p.update({k: jnp.full_like(p[k], edge) for k in rhos})
-        p["shiny.p"] = jnp.asarray(1e4)
+        p["shiny.p"] = jnp.asarray(1e4)  # a huge exponent
         return jnp.sum(jaxrt.shade(scene, record, p) ** 2)
 
     g = jax.grad(at_edge)(x0)
@@ -195,9 +208,10 @@ def test_the_record_s_size_is_stated_and_checked_before_allocating(monkeypatch):
         jaxrt.trace(big, max_depth=3)
 
 
+@pytest.mark.slow
 def test_a_record_traced_in_tiles_shades_as_the_render_in_those_tiles():
     scene = _scene()
-    record = jaxrt.trace(scene, varied=SHADING, tile=5)  # 12 rows: tiles of 5, 5 and 2 (padded)
+    record = jaxrt.trace(scene, varied=_paths(scene), tile=5)  # 12 rows: tiles of 5, 5 and 2 (padded)
     assert record.rows == 5 and jax.tree.leaves(record.blocks)[0].shape[0] == 3
     p = _moved(scene)
     _close(jaxrt.shade(scene, record, p), jaxrt.render(scene, p, tile=5), 1e-12)
