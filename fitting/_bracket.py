@@ -55,7 +55,7 @@ def _solve_bracket(run: _Run, u0, ev0, max_steps: int, rtol: float) -> str:
       from 2.0 on a 160x120 ``grid`` checker); the pixel derivative sees across them, and a
       lower loss along its Gauss-Newton step starts a new bracket there.
 
-    Issue 23: from 1.1 on that checker, Levenberg-Marquardt with the pixel derivative ended at
+    From 1.1 on that checker, Levenberg-Marquardt with the pixel derivative ended at
     2.24, past the optimum 1.5 of a loss monotone in between. Every evaluation counts as a step
     against ``max_steps``; the history records the evaluations with a Jacobian that lower the
     loss (of the scan's values, the lowest, evaluated again with its Jacobian).

@@ -158,7 +158,7 @@ class _Run:
 
         Plain AD is the exact derivative of the point-sampled loss between sample crossings, and
         stops where a piece of it is stationary: near the optimum, a few samples that crossed an
-        edge make such a piece a false minimum (8.7e-5 off eta on a glass sphere, issue 23). The
+        edge make such a piece a false minimum (8.7e-5 off eta on a glass sphere). The
         pixel derivative sees across the crossings; at the true optimum its step is ~0 or leads
         nowhere lower."""
         p = self.problem
