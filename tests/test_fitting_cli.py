@@ -277,6 +277,7 @@ def test_the_command_line_imports_no_solver_library_before_it_solves():
     assert r.stdout.strip() == "[]", r.stdout
 
 
+@pytest.mark.slow
 def test_a_warm_fit_of_a_mesh_scene_in_a_fresh_process_compiles_nothing(tmp_path):
     """A mesh past brute force's reach (auto's BVH in a fit, never Embree's host callback): its
     trace, traced once, and the shading programs its fit repeats are all kept, so a second

@@ -656,6 +656,7 @@ def test_write_mtl_is_whole_or_not_at_all(tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["a.obj", "x.mtl"]
 
 
+@pytest.mark.slow
 def test_a_fits_result_mtl_reads_back_to_the_fitted_values(tmp_path):
     from fitting.cli import main
 

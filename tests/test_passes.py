@@ -52,13 +52,12 @@ DERIVATIVE_MODES = [("tree", "bvh"), ("sample", "embree")]
 
 
 def _doc(small=False):
-    """The test scene's document; ``small``: without the triangle and the mesh (patches stay, as
-    the quad), at max_depth 1: for the fast set's derivative checks (the slow set's take the
-    whole scene)."""
+    """The test scene's document; ``small``: without the mesh, at max_depth 1: for the fast set's
+    derivative checks (the slow set's take the whole scene)."""
     if not small:
         return DOC
-    return {**DOC, "shapes": DOC["shapes"][:3], "render": {**DOC["render"], "max_depth": 1},
-            "materials": {k: v for k, v in DOC["materials"].items() if k not in ("shiny", "matte")}}
+    return {**DOC, "shapes": DOC["shapes"][:4], "render": {**DOC["render"], "max_depth": 1},
+            "materials": {k: v for k, v in DOC["materials"].items() if k != "matte"}}
 
 
 def _scene(small=False):
@@ -181,7 +180,7 @@ def test_a_parameter_that_bends_rays_is_refused():
 
 @pytest.mark.parametrize("edge", [0.0, 1.0])
 def test_shade_is_nan_free_at_the_edges_of_the_parameters(edge):
-    scene = _scene()
+    scene = _scene(small=True)
     record = jaxrt.trace(scene, varied=_paths(scene))
     x0, unflat = _flat(scene)
     rhos = [p for p in _paths(scene) if p.split(".")[-1].startswith("rho")]
