@@ -86,8 +86,6 @@ def _read_file(path: str, field: str, r: Reader):
 def load_mesh(s: dict, field: str, r: Reader, base_dir: str):
     """Vertices (transformed), faces, per-corner shading normals (F x 3 x 3) and per-vertex texture
     coordinates (V x 2: inline ``uv``, else the file's, else ``None``) of a ``mesh`` shape."""
-    import trimesh
-
     has_file = "file" in s
     if has_file == ("vertices" in s or "faces" in s):
         raise r.fail(field, "a mesh needs either 'file' or both 'vertices' and 'faces'")
