@@ -52,7 +52,7 @@ from ._math import V3, dot, normalize, select, take, tangent_zero, uniform_at, w
 from ._tricks import computed, derivative_in_memory
 from ._tricks import move as move_tangent
 from ._optics import refract
-from .geometry import MISS, SEARCH, closest_hit, occluded, surface
+from .geometry import MISS, SEARCH, SPHERE, closest_hit, occluded, surface
 
 BRANCHING = ("tree", "wavefront", "sample")
 
@@ -93,6 +93,14 @@ class Plan:
     textures: tuple = ()
     # per material: its highlight model, "phong" or "blinn" (``_materials.highlight``); empty: all Phong
     highlight: tuple[str, ...] = ()
+    # per sphere: a ray that meets total internal reflection inside it ends there. The sphere is
+    # sealed (``geometry.sealed``: no other surface enters it), so the ray would meet it at every
+    # later hit, for ever, and its material has no local term (``rho``, ``rho_s`` neither
+    # non-zero nor varied) and emits nothing: the path's every later contribution is exactly 0.
+    # Such paths arise where the ray offset starts a ray inside a sphere (a floor's reflection
+    # near the point where a glass ball rests on it) and, forward, would never end (their weight
+    # stays ``rho_r``). Empty where no sphere qualifies (the test is not compiled).
+    traps: tuple[bool, ...] = ()
 
     @property
     def uses_fresnel(self) -> bool:
@@ -189,15 +197,20 @@ def _trace_level(plan: Plan, scene, mats: Materials, rays: Rays, tmin, eps, chil
     live = rays.alive & ~missed
     cos1 = derivative_in_memory(dot(n, v))
     ds, oks = [], []
-    if plan.mirror:
-        ds.append(normalize(n * (2.0 * cos1) - v))
-        oks.append(live & take(np.array(plan.can_reflect), m))
     if plan.refract:
         eta = take(mats.eta, m)
         t, tir = refract(v, n, select(inside, eta, 1.0) / select(inside, 1.0, eta), cos1)
+        frame = frame._replace(tir=tir)
+    if plan.mirror:
+        ds.append(normalize(n * (2.0 * cos1) - v))
+        ok = live & take(np.array(plan.can_reflect), m)
+        if any(plan.traps):  # trapped for ever by total internal reflection: its subtree adds 0
+            sphere = hit.kind == SPHERE
+            ok = ok & ~(inside & tir & sphere & take(np.array(plan.traps), select(sphere, hit.index, 0)))
+        oks.append(ok)
+    if plan.refract:
         ds.append(normalize(t))
         oks.append(live & ~tir & take(np.array(plan.can_refract), m))
-        frame = frame._replace(tir=tir)
     return frame, surf.x, tuple(ds), tuple(oks)
 
 

@@ -21,6 +21,7 @@ from . import _tricks
 from ._math import V3
 from ._paths import parse_path
 from ._scene import FRESNEL, SAMPLERS, Scene, Settings, default_sampler, sampler_problem
+from .geometry import sealed as sealed_spheres
 from .geometry._patch import resolve_and_prepare as resolve_accel
 
 DEFAULT_CAPACITY = 2.0  # wavefront rays per level per camera ray: level 1 is always exact
@@ -90,6 +91,13 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     any_rho = any(live(f"{m}.rho") for m in names)
     can_reflect = tuple(depth > 0 and live(f"{m}.rho_r") for m in names)
     can_refract = tuple(depth > 0 and live(f"{m}.rho_t") for m in names)
+    traps = ()
+    if any(can_refract) and scene.geometry.spheres is not None:
+        # no local term: nothing a trapped ray's later hits could add (``Plan.traps``)
+        dark = [can_refract[i] and not (live(f"{m}.rho") or live(f"{m}.rho_s")) for i, m in enumerate(names)]
+        mats = np.asarray(scene.geometry.spheres.material)
+        traps = tuple(bool(sealed and dark[k]) for sealed, k in zip(sealed_spheres(scene.geometry, float(scene.epsilon)), mats))
+        traps = traps if any(traps) else ()
     cap = float(DEFAULT_CAPACITY if capacity is None else capacity)
     if not (cap > 0 and np.isfinite(cap)):
         raise ValueError(f"capacity must be a positive number, got {capacity!r}")
@@ -107,6 +115,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         tricks=_tricks.active(),
         textures=scene.textures,
         highlight=scene.highlight,
+        traps=traps,
     )
 
 

@@ -12,6 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .._math import V3, as_v3, select, take, where
@@ -187,5 +188,39 @@ def _surface(geom: Geometry, hit: Hit, o: V3, d: V3, texcoords: bool = False) ->
     return Surface(t, x, ng, ns, mat, uv)
 
 
-__all__ = ["Geometry", "Spheres", "Planes", "Patches", "Hit", "Surface", "closest_hit", "occluded", "surface",
+def sealed(geom: Geometry, margin: float) -> tuple[bool, ...]:
+    """Per sphere: no other surface comes nearer its centre than ``radius - margin`` (host
+    arrays; a shape that only touches it, like a floor it rests on, leaves it sealed).
+
+    Inside a sealed sphere every chord ends on the sphere itself, at the angle of incidence it
+    started with (the two ends of a chord make equal angles with the radii), so a ray that meets
+    total internal reflection there meets it again at every later hit, for ever
+    (``Plan.traps``)."""
+    sph = geom.spheres
+    if sph is None:
+        return ()
+    c, r = np.asarray(sph.center, np.float64), np.asarray(sph.radius, np.float64)
+    reach = r - margin  # a surface nearer the centre than this enters the sphere
+    near = np.zeros(len(r), bool)
+    if len(r) > 1:  # the nearest point of another sphere's surface is |distance - its radius| away
+        gap = np.abs(np.linalg.norm(c[:, None] - c[None], axis=-1) - r[None])
+        np.fill_diagonal(gap, np.inf)
+        near |= np.any(gap < reach[:, None], axis=1)
+    if geom.planes is not None:
+        pt, nn = np.asarray(geom.planes.point, np.float64), np.asarray(geom.planes.normal, np.float64)
+        dist = np.abs(np.einsum("spk,pk->sp", c[:, None] - pt[None], nn))
+        near |= np.any(dist < reach[:, None], axis=1)
+    if geom.patches is not None:
+        pa = geom.patches
+        v0, e1, e2 = (np.asarray(a, np.float64) for a in (pa.v0, pa.e1, pa.e2))
+        quad = np.asarray(pa.quad, bool)[:, None]
+        corners = np.stack([v0, v0 + e1, v0 + e2, np.where(quad, v0 + e1 + e2, v0)], axis=1)
+        lo, hi = corners.min(axis=1), corners.max(axis=1)  # each patch's bounding box
+        for s in range(len(r)):  # the box's nearest point to the centre (a patch is no nearer)
+            d = np.linalg.norm(np.clip(c[s], lo, hi) - c[s], axis=1)
+            near[s] |= bool(np.any(d < reach[s]))
+    return tuple(bool(x) for x in ~near)
+
+
+__all__ = ["Geometry", "Spheres", "Planes", "Patches", "Hit", "Surface", "closest_hit", "occluded", "surface", "sealed",
            "MISS", "SPHERE", "PLANE", "PATCH"]

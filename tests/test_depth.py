@@ -1,0 +1,120 @@
+"""Paths that end: rays trapped for ever by total internal reflection inside a sealed sphere
+(``Plan.traps``), and renders at a depth far beyond the scene's longest path."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt import _render as R
+from jaxrt.geometry import Geometry, Patches, Planes, Spheres, sealed
+
+
+
+def _spheres(*cr):
+    return Spheres(np.array([c for c, _ in cr], float), np.array([r for _, r in cr], float), np.zeros(len(cr), np.int32))
+
+
+def _plane(point, normal):
+    return Planes(np.array([point], float), np.array([normal], float), np.zeros(1, np.int32))
+
+
+def _triangle(v0, e1, e2, quad=False):
+    z = np.zeros((1, 3, 3))
+    return Patches(np.array([v0], float), np.array([e1], float), np.array([e2], float), z, np.array([quad]),
+                   np.zeros(1, np.int32))
+
+
+@pytest.mark.parametrize("others, expected", [
+    ({}, True),
+    ({"planes": _plane([0, 0, 0], [0, 1, 0])}, True),  # resting on a floor: touches, does not enter
+    ({"planes": _plane([0, 0.1, 0], [0, 1, 0])}, False),  # the floor cuts it
+    ({"planes": _plane([0.6, 0.5, 0], [1, 0, 0])}, False),  # a wall through its centre
+    ({"patches": _triangle([2, 0, 0], [1, 0, 0], [0, 1, 0])}, True),  # far away
+    ({"patches": _triangle([0.8, 0.4, -0.1], [0.1, 0, 0], [0, 0.1, 0])}, False),  # a triangle inside
+    ({"patches": _triangle([-1, 0, -1], [0, 0, 2], [2, 0, 0], quad=True)}, True),  # a quad floor it rests on
+])
+def test_a_sphere_is_sealed_unless_another_surface_enters_it(others, expected):
+    geom = Geometry(_spheres(([0.6, 0.5, 0], 0.5)), others.get("planes"), others.get("patches"))
+    assert sealed(geom, 1e-4) == (expected,)
+
+
+def test_spheres_seal_each_other_unless_a_surface_enters():
+    far = _spheres(([0, 0, 0], 1.0), ([3, 0, 0], 1.0))
+    inner = _spheres(([0, 0, 0], 1.0), ([0.2, 0, 0], 0.3))  # the small one inside the big one
+    crossing = _spheres(([0, 0, 0], 1.0), ([1.5, 0, 0], 1.0))
+    shell = _spheres(([0, 0, 0], 1.0), ([0, 0, 0], 3.0))  # the big one around the small one
+    assert sealed(Geometry(far, None, None), 1e-4) == (True, True)
+    assert sealed(Geometry(inner, None, None), 1e-4) == (False, True)
+    assert sealed(Geometry(crossing, None, None), 1e-4) == (False, False)
+    assert sealed(Geometry(shell, None, None), 1e-4) == (True, False)
+
+
+INSIDE = {
+    "_": "the eye inside a glass ball, off its centre: the rays that meet the ball at more than the "
+         "critical angle are trapped at once (a sphere's chords keep their angle)",
+    "camera": {"eye": [0.8, 0, 0], "look_at": [0.8, 0, -1], "up": [0, 1, 0], "fov": 60, "width": 24, "height": 18},
+    "render": {"spp": 1, "max_depth": 3},
+    "background": [0.1, 0.2, 0.3], "ambient": 0.1,
+    "materials": {"glass": {"rho_r": 1, "rho_t": 1, "eta": 1.5}, "floor": {"rho": [0.6, 0.5, 0.4], "rho_r": 0.3}},
+    "shapes": [{"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "glass"},
+               {"type": "plane", "point": [0, -2, 0], "normal": [0, 1, 0], "material": "floor"}],
+    "lights": [{"type": "point", "position": [0, 4, 0], "power": 200}],
+}
+
+
+def _bundled():
+    scene = jaxrt.load_scene(jaxrt.__path__[0] + "/scenes/default.json")
+    return scene
+
+
+def test_only_a_dark_refracting_sphere_in_a_sealed_place_ends_trapped_rays():
+    scene = _bundled()
+    assert R.make_plan(scene, max_depth=8).traps == (False, True)  # plastic: not refracting; glass: yes
+    assert R.make_plan(scene, ("glass.rho",), max_depth=8).traps == ()  # a varied local term stays
+    assert R.make_plan(scene, max_depth=0).traps == ()  # no refraction planned
+
+
+def _without_traps(monkeypatch):
+    make = R.make_plan
+    monkeypatch.setattr(R, "make_plan", lambda *a, **k: dataclasses.replace(make(*a, **k), traps=()))
+
+
+def test_ending_trapped_rays_changes_no_image(monkeypatch):
+    """Ended, or traced to the end, the image is the same (a trapped ray's later hits add
+    nothing); and they are trapped: the trace has rays in total internal reflection inside the
+    ball at its first level."""
+    scene = jaxrt.scene_from_dict(INSIDE)
+    first = jax.tree.map(lambda a: np.asarray(a)[0], jaxrt.trace(scene).blocks[0])  # tile 0, the loop's levels
+    trapped = first.frame.tir[0] & first.frame.inside[0] & first.alive[0]
+    assert trapped.sum() > 50  # of 432 camera rays
+    ended = np.asarray(jaxrt.render(scene))
+    _without_traps(monkeypatch)
+    np.testing.assert_allclose(ended, np.asarray(jaxrt.render(scene)), rtol=0, atol=1e-12)
+
+
+@pytest.mark.slow  # two gradient programs (40-60 s)
+def test_ending_trapped_rays_changes_no_derivative(monkeypatch):
+    scene = jaxrt.scene_from_dict(INSIDE)
+    paths = ("floor.rho_r", "glass.rho_r", "glass.eta", "floor.rho")
+    x, t = np.array([0.3, 1.0, 1.5, 0.6]), np.array([1.0, -0.5, 0.3, 0.7])
+    jvp = lambda: np.asarray(jax.jvp(lambda x: jaxrt.render(scene, dict(zip(paths, x))), (x,), (t,))[1])
+    ended = jvp()
+    _without_traps(monkeypatch)
+    np.testing.assert_allclose(ended, jvp(), rtol=0, atol=1e-12)
+
+
+def test_a_million_levels_end_with_the_last_live_ray():
+    """``max_depth`` 10^6 renders (the levels stop when no ray is left alive; the trapped rays,
+    whose weight never falls, have ended), the same image as a depth past which every path's
+    weight has run out."""
+    scene = jaxrt.scene_from_dict(INSIDE)
+    with jax.enable_x64(False):
+        deep = np.asarray(jaxrt.render(scene, max_depth=10**6))
+        shallow = np.asarray(jaxrt.render(scene, max_depth=300))
+    assert np.all(np.isfinite(deep))
+    np.testing.assert_allclose(deep, shallow, rtol=0, atol=1e-6)
