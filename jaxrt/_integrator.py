@@ -101,6 +101,10 @@ class Plan:
     # near the point where a glass ball rests on it) and, forward, would never end (their weight
     # stays ``rho_r``). Empty where no sphere qualifies (the test is not compiled).
     traps: tuple[bool, ...] = ()
+    # adaptive depth (Hall and Greenberg): a child whose path weight is below this in every
+    # channel is no ray. 0 where a weight parameter (``rho_r``, ``rho_t``, ``eta``) is varied or
+    # the trace is recorded (``make_plan``): what a fit differentiates is never pruned.
+    min_weight: float = 0.0
 
     @property
     def uses_fresnel(self) -> bool:
@@ -427,6 +431,9 @@ def _carries(plan: Plan, ok, w: V3):
     bounces inside glass, or a Fresnel factor of 0) is no ray, so the levels end when every path
     has (the while loop in :func:`trace`); the image is the same. Where parameters are
     differentiated it stays a ray: its weight's derivative need not be 0."""
+    if plan.min_weight > 0:  # adaptive depth (``Plan.min_weight``): below the threshold in every channel
+        w = jax.lax.stop_gradient(w)
+        ok = ok & ((w.x >= plan.min_weight) | (w.y >= plan.min_weight) | (w.z >= plan.min_weight))
     if not plan.forward_only:
         return ok
     return ok & ((w.x != 0) | (w.y != 0) | (w.z != 0))

@@ -115,7 +115,8 @@ def trace(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, varied:
     # planned branch stays a ray, whatever its weight (``_carries``)
     plan = make_plan(scene, names, spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
                      branching=branching, capacity=capacity, accel=accel, lazy=True)
-    plan = dataclasses.replace(plan, forward_only=False)
+    # and nothing is pruned by weight: a record is shaded at other weights (``Plan.min_weight``)
+    plan = dataclasses.replace(plan, forward_only=False, min_weight=0.0)
     h, w = scene.camera.height, scene.camera.width
     rows = h if tile is None else max(1, min(h, int(tile)))
     if tile is None:  # a large image is traced in tiles, as a forward render is (its levels stay in cache)

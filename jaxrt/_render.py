@@ -53,7 +53,7 @@ def merge(scene: Scene, overrides: Optional[Mapping[str, Array]], dtype) -> dict
 
 
 def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None, fresnel=None,
-              branching=None, capacity=None, accel=None, lazy=None) -> Plan:
+              branching=None, capacity=None, accel=None, lazy=None, min_weight=None) -> Plan:
     """Choose the program's structure from the scene and the names of the varied parameters.
 
     ``lazy`` (``Plan.lazy``: chunks read their own rays, for programs that are not
@@ -98,6 +98,11 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         mats = np.asarray(scene.geometry.spheres.material)
         traps = tuple(bool(sealed and dark[k]) for sealed, k in zip(sealed_spheres(scene.geometry, float(scene.epsilon)), mats))
         traps = traps if any(traps) else ()
+    mw = s.min_weight if min_weight is None else float(min_weight)
+    if not (mw >= 0 and np.isfinite(mw)):
+        raise ValueError(f"min_weight must be a number >= 0, got {min_weight!r}")
+    if any(f"{m}.{f}" in varied for m in names for f in ("rho_r", "rho_t", "eta")):
+        mw = 0.0  # a weight that is differentiated is never pruned (its derivative need not be small)
     cap = float(DEFAULT_CAPACITY if capacity is None else capacity)
     if not (cap > 0 and np.isfinite(cap)):
         raise ValueError(f"capacity must be a positive number, got {capacity!r}")
@@ -116,6 +121,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         textures=scene.textures,
         highlight=scene.highlight,
         traps=traps,
+        min_weight=mw if any(can_reflect) or any(can_refract) else 0.0,
     )
 
 
@@ -206,7 +212,7 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
            fresnel: Optional[str] = None, branching: Optional[str] = None, capacity: Optional[float] = None,
            tile: Optional[int] = None, mesh=None, progress: Optional[bool] = None,
            accel: Optional[str] = None, return_info: bool = False, edge_grad=None,
-           edge_step: Optional[float] = None) -> Float[Array, "H W 3"]:
+           edge_step: Optional[float] = None, min_weight: Optional[float] = None) -> Float[Array, "H W 3"]:
     """Render ``scene`` as a ``(height, width, 3)`` linear RGB image.
 
     ``params`` (possibly partial, paths as in :func:`parameters`, single channels as
@@ -216,7 +222,11 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     Fresnel model (``"exact"`` or ``"schlick"``) of every material that has one, or turns
     Fresnel weighting off (``"none"``). ``branching`` is ``"wavefront"`` (default), ``"tree"``
     or ``"sample"`` and ``capacity`` is the wavefront's rays per level as a multiple of the
-    camera rays (default 2, so the first bounce is always exact). With ``return_info`` the result is ``(image, info)`` where
+    camera rays (default 2, so the first bounce is always exact). ``min_weight`` (default: the
+    scene's ``render.min_weight``, 0) ends a path where its weight (the product of the ``w_r``,
+    ``w_t`` along it) falls below it in every channel (adaptive depth); it is ignored, so nothing
+    is pruned, where ``params`` names a weight parameter (a material's ``rho_r``, ``rho_t``,
+    ``eta``). With ``return_info`` the result is ``(image, info)`` where
     ``info["dropped_weight"]`` is the mean path weight per sample lost to the capacity.
 
     Large images: ``tile`` renders ``tile`` rows at a time (memory bounded by one tile; a
@@ -245,7 +255,7 @@ def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: O
     # program (lazy reads), the same one as without ``params``
     traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves(dict(params or {})))
     plan = make_plan(scene, tuple(params or ()), spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
-                     branching=branching, capacity=capacity, accel=accel, lazy=not traced)
+                     branching=branching, capacity=capacity, accel=accel, lazy=not traced, min_weight=min_weight)
     h = scene.camera.height
     check_size(scene.camera.width, h, plan, dtype, tile=tile, traced=traced, mesh=mesh)
     merged = merge(scene, params, dtype)

@@ -69,6 +69,7 @@ class Settings:
     seed: int = 0
     max_depth: int = 4
     epsilon: float = 1e-4
+    min_weight: float = 0.0
 
 
 class Camera(eqx.Module):
@@ -188,7 +189,7 @@ class _Loader:
 
     def settings(self, s: Any, points: np.ndarray) -> Settings:
         r = self.r
-        s = r.object(s, "render", ("spp", "sampler", "seed", "max_depth", "epsilon"))
+        s = r.object(s, "render", ("spp", "sampler", "seed", "max_depth", "epsilon", "min_weight"))
         spp = r.integer(s.get("spp", 1), "render.spp", ge=1)
         if "sampler" in s:
             sampler = r.string(s["sampler"], "render.sampler", SAMPLERS)
@@ -204,7 +205,8 @@ class _Loader:
         else:
             scale, norm = _half_diagonal(points)
             epsilon = 2e-4 * scale * norm if scale > 0 else 1e-4
-        return Settings(spp, sampler, seed, max_depth, epsilon)
+        min_weight = r.number(s.get("min_weight", 0), "render.min_weight", ge=0)
+        return Settings(spp, sampler, seed, max_depth, epsilon, float(min_weight))
 
     def obj_files(self, shapes: Any, mats: Any):
         """The ``obj`` shapes' files read ahead of the materials (their MTL materials join the

@@ -30,6 +30,8 @@ def parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     r.add_argument("--fresnel", choices=("none", "exact", "schlick"), help="swap the Fresnel model of materials that have one (none: off)")
     r.add_argument("--branching", choices=("wavefront", "tree", "sample"), help="recursion mode (default wavefront)")
     r.add_argument("--capacity", type=float, help="wavefront rays per level, as a multiple of the camera rays")
+    r.add_argument("--min-weight", type=float, help="end a path where its weight falls below this (adaptive "
+                   "depth; overrides the scene's render.min_weight, default 0: off)")
     r.add_argument("--accel", choices=("auto", "bvh", "embree", "brute"),
                    help="triangle search route (default auto: Embree on CPU, the JAX BVH elsewhere)")
     r.add_argument("--tile", type=int, metavar="ROWS", help="render in tiles of this many rows (bounded memory)")
@@ -67,7 +69,8 @@ def render_command(args) -> int:
     if os.path.splitext(args.output)[1].lower() not in (".exr", ".png"):
         return _fail(f"{args.output}: output must end in .exr or .png")
     kw = dict(spp=args.spp, max_depth=args.max_depth, sampler=args.sampler, seed=args.seed, fresnel=args.fresnel,
-              branching=args.branching, capacity=args.capacity, accel=args.accel, tile=args.tile)
+              branching=args.branching, capacity=args.capacity, accel=args.accel, tile=args.tile,
+              min_weight=args.min_weight)
     try:
         t0 = time.perf_counter()
         image, info = jaxrt.render(scene, return_info=True, **kw)

@@ -118,3 +118,51 @@ def test_a_million_levels_end_with_the_last_live_ray():
         shallow = np.asarray(jaxrt.render(scene, max_depth=300))
     assert np.all(np.isfinite(deep))
     np.testing.assert_allclose(deep, shallow, rtol=0, atol=1e-6)
+
+
+# --- adaptive depth (min_weight) ---------------------------------------------------------------
+
+MIRRORS = {
+    "camera": {"eye": [0, 0, 0.5], "look_at": [0, 0, -1], "up": [0, 1, 0], "fov": 10, "width": 1, "height": 1},
+    "render": {"max_depth": 40},
+    "ambient": 1.0,
+    "materials": {"m": {"rho": 0.5, "rho_r": 0.6}},
+    "shapes": [{"type": "plane", "point": [0, 0, -1], "normal": [0, 0, 1], "material": "m"},
+               {"type": "plane", "point": [0, 0, 1], "normal": [0, 0, -1], "material": "m"}],
+}
+
+
+@pytest.mark.parametrize("min_weight", [0.0, 0.01])
+def test_between_two_mirrors_a_path_ends_where_its_weight_falls_below_min_weight(min_weight):
+    """The ray bounces between two facing mirrors (weight 0.6^k at its k-th hit) for ever: with
+    ``min_weight`` it ends at the first hit whose mirror ray would weigh less, so the pixel is
+    the ambient terms ``0.6^k (rho/pi) k_a`` for ``k`` up to ``floor(log(min_weight)/log(0.6))``."""
+    scene = jaxrt.scene_from_dict(MIRRORS)
+    last = 40 if min_weight == 0 else min(40, int(np.floor(np.log(min_weight) / np.log(0.6))))
+    want = sum(0.6**k for k in range(last + 1)) * 0.5 / np.pi
+    np.testing.assert_allclose(np.asarray(jaxrt.render(scene, min_weight=min_weight))[0, 0], want, rtol=1e-12)
+    doc = dict(MIRRORS, render=dict(MIRRORS["render"], min_weight=min_weight))  # the format's field
+    np.testing.assert_allclose(np.asarray(jaxrt.render(jaxrt.scene_from_dict(doc)))[0, 0], want, rtol=1e-12)
+    # differentiated in a parameter that weighs no path: pruned alike, and the derivative is the
+    # pruned image's (d/d rho of the sum above)
+    d = jax.grad(lambda r: jaxrt.render(scene, {"m.rho": r}, min_weight=min_weight)[0, 0, 0])(0.5)
+    np.testing.assert_allclose(d, want / 0.5, rtol=1e-12)
+
+
+def test_a_weight_that_is_varied_or_recorded_is_never_pruned():
+    scene = jaxrt.scene_from_dict(MIRRORS)
+    assert R.make_plan(scene, min_weight=0.01).min_weight == 0.01
+    for path in ("m.rho_r", "m.rho_r[1]", "m.eta", "m.rho_t"):
+        assert R.make_plan(scene, (path,), min_weight=0.01).min_weight == 0.0, path
+    full = sum(0.6**k for k in range(41)) * 0.5 / np.pi
+    got = jaxrt.render(scene, {"m.rho_r": 0.6}, min_weight=0.01)  # named: a fit's parameter
+    np.testing.assert_allclose(np.asarray(got)[0, 0], full, rtol=1e-12)
+    record = jaxrt.trace(jaxrt.scene_from_dict(dict(MIRRORS, render=dict(MIRRORS["render"], min_weight=0.01))))
+    assert record.plan.min_weight == 0.0
+    np.testing.assert_allclose(np.asarray(record.image)[0, 0], full, rtol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [-0.1, "x", float("nan")])
+def test_a_bad_min_weight_is_an_error_naming_the_field(bad):
+    with pytest.raises(jaxrt.SceneError, match="render.min_weight"):
+        jaxrt.scene_from_dict(dict(MIRRORS, render={"min_weight": bad}))
