@@ -5,7 +5,8 @@ For each setting: compile time (first call minus steady state), steady-state tim
 with many samples and deep recursion. Writes a Markdown table, a CSV and a Pareto plot
 (error against time).
 
-Knobs (``SWEEPS``): ``spp`` (with each sampler), ``depth``, ``precision``, ``fresnel``,
+Knobs (``SWEEPS``): ``spp`` (with each sampler), ``depth``, ``min_weight`` (adaptive depth, at the
+reference's ``max_depth``), ``precision``, ``fresnel``,
 ``branching``, ``specialization`` (the scene's program against the general one), ``accel``
 (each patch-search route, for scenes with triangles or quads), ``samples`` (the points per face
 of the area lights, at the scene's spp and sampler, for scenes with area lights; its error is
@@ -62,8 +63,8 @@ def reference(scene, *, spp: int = 256, max_depth: int = 10) -> np.ndarray:
         return np.asarray(render(scene, spp=spp, sampler=sampler, max_depth=max_depth, capacity=4.0), np.float64)
 
 
-SWEEPS = ("spp", "depth", "precision", "fresnel", "branching", "specialization", "accel", "samples", "fit", "mitsuba")
-DEFAULT_SWEEPS = SWEEPS[:8]  # "fit" and "mitsuba" take longer: asked for by name
+SWEEPS = ("spp", "depth", "min_weight", "precision", "fresnel", "branching", "specialization", "accel", "samples", "fit", "mitsuba")
+DEFAULT_SWEEPS = SWEEPS[:9]  # "fit" and "mitsuba" take longer: asked for by name
 SAMPLES_REF = 1024  # the points per face of the ``samples`` knob's reference
 
 
@@ -84,7 +85,7 @@ def fit_parameters(scene) -> list[str]:
 
 def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, repeats=3, spps=(1, 4, 16, 64),
           depths=range(0, 9), base_spp=None, base_depth=None, progress=print, doc=None, base_dir=".",
-          samples=(1, 4, 16, 64)) -> list[Row]:
+          samples=(1, 4, 16, 64), min_weights=(0.0, 1e-3, 1e-2, 1e-1)) -> list[Row]:
     """Measure each knob with the others at the scene's settings (or ``base_spp``/``base_depth``).
 
     ``doc``/``base_dir``: the scene's document and its folder, for the ``mitsuba`` knob."""
@@ -115,6 +116,10 @@ def sweep(scene, *, sweeps=DEFAULT_SWEEPS, ref=None, ref_spp=256, ref_depth=10, 
     if "depth" in sweeps:
         for d in depths:
             run("max_depth", str(d), max_depth=d)
+    if "min_weight" in sweeps:  # adaptive depth, at the reference's depth (where it has paths to end)
+        for mw in min_weights:
+            run("min_weight", f"{mw:g} at max_depth {ref_depth}" if mw else f"0 (off) at max_depth {ref_depth}",
+                max_depth=ref_depth, min_weight=mw)
     if "precision" in sweeps:
         run("precision", "float32", x64=False)
         run("precision", "float64", x64=True)

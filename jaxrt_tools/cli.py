@@ -16,8 +16,9 @@ def _parser():
     b = sub.add_parser("bench", help="measure every speed/accuracy knob against a float64 reference")
     b.add_argument("scene", nargs="?", default="default", help="scene file, or 'default' for the bundled scene")
     b.add_argument("--out", default="bench_out", help="folder for bench.md, bench.csv and pareto.png")
-    b.add_argument("--sweep", default="spp,depth,precision,fresnel,branching,specialization,accel,samples",
-                   help="comma-separated knobs: spp, depth, precision, fresnel, branching, specialization, accel, "
+    b.add_argument("--sweep", default="spp,depth,min_weight,precision,fresnel,branching,specialization,accel,samples",
+                   help="comma-separated knobs: spp, depth, min_weight (adaptive depth), precision, fresnel, "
+                        "branching, specialization, accel, "
                         "samples (points per face of area lights) (the default), and fit (parameter error of fits "
                         "with cheaper settings) and mitsuba "
                         "(Mitsuba 3 llvm_ad_rgb on the same scene), or all")
@@ -87,7 +88,8 @@ def bench_command(args) -> int:
         if args.size:
             w, h = (int(v) for v in args.size.lower().split("x"))
             doc["camera"] = dict(doc["camera"], width=w, height=h)
-    rows = _bench.sweep(scene, sweeps=sweeps, ref=ref, repeats=args.repeats, spps=spps, depths=range(lo, hi + 1),
+    rows = _bench.sweep(scene, sweeps=sweeps, ref=ref, ref_depth=args.ref_depth, repeats=args.repeats, spps=spps,
+                        depths=range(lo, hi + 1),
                         doc=doc, base_dir=os.path.dirname(os.path.abspath(path)))
     paths = _bench.write(rows, args.out, title=f"jaxrt bench: {os.path.basename(path)} at {cam.width}x{cam.height}")
     print(f"wrote {paths['md']}, {paths['csv']}, {paths['png']}")

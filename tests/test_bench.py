@@ -38,6 +38,7 @@ SPPS, DEPTHS = (1, 16), range(0, 3)  # each depth its own program (about 7 s to 
 EXPECTED = (
     [("spp", "1 center")] + [("spp", f"16 {s}") for s in ("grid", "stratified", "random")]
     + [("max_depth", str(d)) for d in DEPTHS]
+    + [("min_weight", f"{w} at max_depth 6") for w in ("0 (off)", "0.001", "0.01", "0.1")]
     + [("precision", "float32"), ("precision", "float64")]
     + [("fresnel", "exact"), ("fresnel", "schlick")]
     + [("branching", "tree (exact)")] + [("branching", f"wavefront capacity {c}") for c in ("2", "1", "0.5")]
@@ -112,6 +113,9 @@ def test_bench_errors_shrink_with_spp_and_depth(bench):
     assert rmse["spp", "16 grid"] < rmse["spp", "1 center"]
     # deeper recursion: the mirror, the glass and the floor's reflection add the light the reference has
     assert rmse["max_depth", "2"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
+    # adaptive depth: the error grows as the threshold does (more of the deep light is cut)
+    mw = [rmse["min_weight", f"{w} at max_depth 6"] for w in ("0 (off)", "0.001", "0.01", "0.1")]
+    assert mw[0] <= mw[1] <= mw[2] <= mw[3] and mw[0] < mw[3]
     # float32 and float64 at the same samples differ by rounding only
     assert rmse["precision", "float32"] == pytest.approx(rmse["precision", "float64"], abs=1e-4)
     # the general program computes the same image as the specialized one
