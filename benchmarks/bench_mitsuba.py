@@ -1,7 +1,7 @@
 """jaxrt against Mitsuba 3 on the same scenes: time, error, time at equal error, gradients.
 
     python benchmarks/bench_mitsuba.py [--scenes diffuse,mirror,glass] [--size 256] [--repeats 5]
-        [--threads 2] [--profile] [--json RUN.json] [--out RUN.md]
+        [--rounds 9] [--per-round 3] [--threads 2] [--profile] [--json RUN.json] [--out RUN.md]
     python benchmarks/bench_mitsuba.py --merge RUN1.json RUN2.json [--out MEDIANS.md]
 
 Both renderers run in this process on the CPU: ours is ``jaxrt.render`` (float32, the default
@@ -21,6 +21,10 @@ What is measured, per scene:
   ``--ref-calls`` stratified renders of ``--ref-spp`` samples each (cached on disk). The RMSE is
   the mean over the timed renders (different seeds). The time ratio *at equal error* divides our
   time by Mitsuba's time interpolated (log-log) on its own time-against-RMSE curve at our RMSE.
+* **Interleaved rounds** (``--rounds``, ``--per-round``): both renderers, one after the other
+  in each round, at equal error (the glass scene: Mitsuba at the spp it needed to match ours):
+  the median of the rounds' medians, the spread (slowest round / fastest) of each, and the
+  median of the per-round ratios, the figure least moved by the machine's other tenants.
 * **Agreement** (diffuse scene): both renderers at the same jitter-free sample positions
   (``grid``, float64 ours) differ only by float32 rounding and shadow-ray offsets; Mitsuba
   averaged over as many samples as the reference is compared with the reference against the
@@ -82,11 +86,11 @@ SCENE_DIR = os.path.join(ROOT, "jaxrt", "scenes")
 # Mitsuba must match
 CONFIG = {
     "diffuse": dict(ours=(1, 4, 16), mitsuba=(1, 4, 16, 64), grad=("clay.rho",), grad_ours=(),
-                    mi_grad=("prb", "direct")),
+                    mi_grad=("prb", "direct"), steady=16),
     "mirror": dict(ours=(1, 4, 16), mitsuba=(1, 4, 16, 64), grad=("gold.rho_r",), grad_ours=(),
-                   mi_grad=("path",)),
+                   mi_grad=("path",), steady=16),
     "glass": dict(ours=(1, 4, 16, 64), mitsuba=(1, 4, 16, 64, 256, 1024), grad=("mirror.rho_r", "glass.rho_t"),
-                  grad_ours=("glass.eta",), mi_grad=("path",), match=4),
+                  grad_ours=("glass.eta",), mi_grad=("path",), match=4, steady=4),
 }
 GRAD_SPPS = (4, 16)
 FIELD_KEYS = {"rho": "reflectance", "rho_r": "specular_reflectance", "rho_t": "specular_transmittance"}
@@ -281,6 +285,39 @@ def measure_forward(name, doc, scene, ref, mits, repeats, log):
             rows[-1]["bias_z"] = float(diff.mean() / sem) if sem > 0 else 0.0
         log(f"  mitsuba spp {spp:5d}: {med * 1e3:9.1f} ms (compile {first - med:5.2f} s)  RMSE {rows[-1]['rmse']:.3e}")
     return rows
+
+
+def measure_steady(name, doc, scene, mits, rounds, per_round, log, match=None):
+    """Both renderers interleaved: ``rounds`` rounds, each ``per_round`` calls of ours and then as
+    many of Mitsuba's (warmed up once before the first round); per renderer, the median of each
+    round's median, and the spread over the rounds (largest round median / smallest). The spp are
+    equal-error ones: ours at ``CONFIG[name]['steady']``, Mitsuba's at the same spp, or at the spp
+    it needed to match our error (``match``: :func:`measure_match`). Each round's ratio is taken
+    under that round's load, so the median ratio is steadier than either renderer's times."""
+    spp = CONFIG[name]["steady"]
+    mspp = match["tries"][-1]["spp"] if match else spp
+    sc, _ = mits.scene(doc, mspp)
+    fo = lambda s: jax.block_until_ready(jaxrt.render(scene, spp=spp, seed=s))
+    fm = lambda s: mits.render(sc, s)
+    with jax.enable_x64(False):
+        for f in (fo, fm):  # compile, then the slower first calls after it (``timed``)
+            f(0), f(0)
+        med_o, med_m = [], []
+        for k in range(rounds):
+            for f, meds in ((fo, med_o), (fm, med_m)):
+                ts = []
+                for j in range(per_round):
+                    t0 = time.perf_counter()
+                    f(1 + k * per_round + j)
+                    ts.append(time.perf_counter() - t0)
+                meds.append(statistics.median(ts) * 1e3)
+            log(f"  round {k + 1}/{rounds}: jaxrt {med_o[-1]:8.1f} ms  Mitsuba {med_m[-1]:8.1f} ms  "
+                f"ratio {med_o[-1] / med_m[-1]:.2f}")
+    ratios = [a / b for a, b in zip(med_o, med_m)]
+    return dict(spp=spp, mitsuba_spp=mspp, rounds=rounds, per_round=per_round, jaxrt_ms=med_o, mitsuba_ms=med_m,
+                jaxrt_median=statistics.median(med_o), mitsuba_median=statistics.median(med_m),
+                jaxrt_spread=max(med_o) / min(med_o), mitsuba_spread=max(med_m) / min(med_m),
+                ratio_median=statistics.median(ratios), ratio_min=min(ratios), ratio_max=max(ratios))
 
 
 def interp_loglog(xs, ys, x):
@@ -708,6 +745,19 @@ def report(res) -> str:
                     + f": Mitsuba needs spp {last['spp']} and {_fmt_ms(last['time_ms'])} ms; our time is "
                     f"{o['time_ms'] / last['time_ms']:.2f}x Mitsuba's" + ("" if last["rmse"] <= mt["target_rmse"] * 1.02
                                                                          else " (still above our error)") + "."]
+        if "steady" in s:
+            st = s["steady"]
+            out += ["", f"**Interleaved rounds** ({st['rounds']} rounds of {st['per_round']} calls each, jaxrt at spp "
+                    f"{st['spp']}, Mitsuba at spp {st['mitsuba_spp']}, the two at equal error where they differ; "
+                    "medians of the rounds' medians; spread = slowest round / fastest):", "",
+                    "| renderer | median (ms) | spread (max/min) | round medians (ms) |", "|---|---|---|---|",
+                    f"| jaxrt | {_fmt_ms(st['jaxrt_median'])} | {st['jaxrt_spread']:.2f} | "
+                    + ", ".join(_fmt_ms(x) for x in st["jaxrt_ms"]) + " |",
+                    f"| Mitsuba | {_fmt_ms(st['mitsuba_median'])} | {st['mitsuba_spread']:.2f} | "
+                    + ", ".join(_fmt_ms(x) for x in st["mitsuba_ms"]) + " |", "",
+                    f"Ratio jaxrt / Mitsuba per round: median {st['ratio_median']:.2f} (from {st['ratio_min']:.2f} to "
+                    f"{st['ratio_max']:.2f}); jaxrt's spread over Mitsuba's: "
+                    f"{st['jaxrt_spread'] / st['mitsuba_spread']:.2f}."]
         if "verify" in s:
             g, c = s["verify"]["grid"], s["verify"]["converged"]
             out += ["", f"**Agreement**: same {g['spp']} jitter-free sample positions, ours float64 vs Mitsuba: RMS "
@@ -798,6 +848,8 @@ def main(argv=None):
     ap.add_argument("--ref-calls", type=int, default=64, help="reference renders averaged")
     ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "jaxrt_bench_mitsuba"),
                     help="folder for the cached references")
+    ap.add_argument("--rounds", type=int, default=9, help="interleaved rounds of both renderers (0: none)")
+    ap.add_argument("--per-round", type=int, default=3, help="calls of each renderer per round")
     ap.add_argument("--no-grad", action="store_true", help="skip the gradient and compile measurements")
     ap.add_argument("--profile", action="store_true", help="profile our forward pass by stage")
     ap.add_argument("--profile-spp", type=int, default=4)
@@ -833,6 +885,8 @@ def main(argv=None):
                 s["match"] = measure_match(name, doc, ref, mits, s["forward"], args.repeats, log)
             if name == "diffuse":
                 s["verify"] = verify_diffuse(doc, scene, ref, noise_var, mits, args.ref_calls, args.ref_spp, log)
+            if args.rounds:
+                s["steady"] = measure_steady(name, doc, scene, mits, args.rounds, args.per_round, log, s.get("match"))
             if not args.no_grad:
                 s["grad"] = measure_grads(name, doc, scene, ref, mits, args.repeats, log)
             if args.profile:
