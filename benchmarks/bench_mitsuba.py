@@ -492,7 +492,7 @@ def _scoped_stages():
     from jaxrt import _materials as M
     from jaxrt import _render as R
 
-    targets = [(I, "closest_hit", "closest_hit"), (M, "occluded", "shadow_rays"), (I, "surface", "surface"),
+    targets = [(I, "closest_hit", "closest_hit"), (I, "occluded", "shadow_rays"), (I, "surface", "surface"),
                (M, "local", "shading"), (I, "_compact", "compaction"), (I, "_place", "compaction"),
                (I, "_sample_branch", "sample_branch"), (I, "refract", "fresnel_refract"),
                (M, "fresnel_exact", "fresnel_refract"), (M, "fresnel_schlick", "fresnel_refract"),

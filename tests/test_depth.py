@@ -166,3 +166,22 @@ def test_a_weight_that_is_varied_or_recorded_is_never_pruned():
 def test_a_bad_min_weight_is_an_error_naming_the_field(bad):
     with pytest.raises(jaxrt.SceneError, match="render.min_weight"):
         jaxrt.scene_from_dict(dict(MIRRORS, render={"min_weight": bad}))
+
+
+@pytest.mark.slow  # two gradient programs compiled (20-40 s)
+def test_the_gradient_program_is_the_same_size_at_every_depth():
+    """Compile time flat in ``max_depth``: the levels after the camera's run as one loop, so the
+    optimized gradient program (XLA's HLO after its passes: no loop unrolled by depth) has the
+    same loops at depth 2 as at depth 8 and, to a few constants, the same instructions
+    (measured: 27,009 and 27,010 lines; counters, not a clock)."""
+    scene = jaxrt.scene_from_dict(INSIDE)
+    paths = ("glass.eta", "glass.rho_t", "floor.rho_r")
+
+    def size(depth):
+        loss = lambda x: jaxrt.render(scene, dict(zip(paths, x)), max_depth=depth).sum()
+        text = jax.jit(jax.grad(loss)).lower(np.array([1.5, 1.0, 0.3])).compile().as_text()
+        return text.count("\n"), text.count(" while(")
+
+    two, eight = size(2), size(8)
+    assert two[1] == eight[1] and abs(two[0] - eight[0]) <= 10
+    assert two[1] > 0  # the levels' loop, forward and backward
