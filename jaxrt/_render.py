@@ -92,7 +92,8 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
     can_reflect = tuple(depth > 0 and live(f"{m}.rho_r") for m in names)
     can_refract = tuple(depth > 0 and live(f"{m}.rho_t") for m in names)
     traps = ()
-    if any(can_refract) and scene.geometry.spheres is not None:
+    concrete = not any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((scene.geometry, scene.epsilon)))
+    if any(can_refract) and scene.geometry.spheres is not None and concrete:  # (traced geometry: no rule)
         # no local term: nothing a trapped ray's later hits could add (``Plan.traps``)
         dark = [can_refract[i] and not (live(f"{m}.rho") or live(f"{m}.rho_s")) for i, m in enumerate(names)]
         mats = np.asarray(scene.geometry.spheres.material)
