@@ -197,7 +197,8 @@ def test_shade_is_nan_free_at_the_edges_of_the_parameters(edge):
 
 
 def test_the_record_s_size_is_stated_and_checked_before_allocating(monkeypatch):
-    scene = _scene()
+    # the small scene: its trace is the program test_a_parameter_that_bends_rays_is_refused compiled
+    scene = _scene(small=True)
     record = jaxrt.trace(scene)
     per = record.bytes_per_sample
     assert 0 < per < 4096 and record.nbytes == per * 16 * 12 * 4
