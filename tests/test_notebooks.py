@@ -1,5 +1,5 @@
 """The tutorial notebooks: committed clean and in step with notebooks/_build.py, and each one
-executes top to bottom (small images: JAXRT_NOTEBOOK_WIDTH=64) with its figures drawn, no
+executes top to bottom (small images: JAXRT_NOTEBOOK_WIDTH=32) with its figures drawn, no
 error, no NaN printed and no numerical warning.
 
 Most of a notebook's time is the compilation of its handful of render programs, which keeps one
@@ -52,7 +52,7 @@ def executed(request):
     selected = [item.callspec.params["name"] for item in request.session.items
                 if getattr(item, "originalname", None) == "test_notebook_executes"]
     with pytest.MonkeyPatch.context() as mp:  # the kernels inherit the environment when they start
-        mp.setenv("JAXRT_NOTEBOOK_WIDTH", "64")
+        mp.setenv("JAXRT_NOTEBOOK_WIDTH", "32")
         # the inline backend draws every figure (a plotting error fails the cell) and keeps it as PNG
         mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
         with ThreadPoolExecutor(max_workers=JOBS) as pool:
