@@ -88,7 +88,7 @@ WIP_NOTEBOOKS = ()  # notebooks of an open issue, by name prefix (none now)
 FIRST = {
     "main": ("test_stability.py", "test_passes.py", "test_edge_gradients.py", "test_bvh.py", "test_fitting.py", "test_gradients.py",
              "test_fitting_cli.py", "test_closed_forms.py", "test_extremes.py", "test_tricks.py", "test_textures.py",
-             "test_integrator.py", "test_meshes.py"),
+             "test_integrator.py", "test_depth.py", "test_meshes.py"),
     "slow": ("test_passes.py", "test_integrator.py", "test_scale_out.py", "test_edge_gradients.py", "test_notebooks.py",
              "test_bench.py", "test_textures.py", "test_bench_fit.py", "test_bvh.py", "test_tricks.py",
              "test_fit_textures.py", "test_stability.py", "test_extremes.py"),
