@@ -3,7 +3,7 @@
     python notebooks/_build.py
 
 Edit the cells here, rebuild, and commit the .ipynb files (they are written without outputs);
-CI executes them (tests/test_notebooks.py, at JAXRT_NOTEBOOK_WIDTH=64).
+CI executes them (tests/test_notebooks.py, at JAXRT_NOTEBOOK_WIDTH=32).
 
 Every distinct render program costs seconds to compile, so each notebook keeps their number
 small: one scene per topic, variations passed as parameter values (a parameter named in
@@ -23,7 +23,7 @@ import jaxrt
 
 jaxrt.enable_cache()  # compiled programs persist on disk: a second run compiles nothing (jaxrt.cache_dir())
 
-# CI runs the notebooks small: JAXRT_NOTEBOOK_WIDTH=64. Interactive default: 160.
+# CI runs the notebooks small: JAXRT_NOTEBOOK_WIDTH=32. Interactive default: 160.
 W = int(os.environ.get("JAXRT_NOTEBOOK_WIDTH", 160)); H = W * 3 // 4
 
 def srgb(im):
