@@ -412,6 +412,16 @@ def batch_mismatch(scenes) -> Optional[int]:
     return next((k for k, sc in enumerate(scenes[1:], 1) if _batch_structure(sc) != first), None)
 
 
+def _batch_traps(plan: Plan, scenes) -> Plan:
+    """``plan`` (made from the first scene) ending trapped rays only in the spheres sealed in
+    every scene of a batch (``Plan.traps``: the scenes' geometry differs, their plan is one)."""
+    if not plan.traps:
+        return plan
+    each = [sealed_spheres(sc.geometry, float(sc.epsilon)) for sc in scenes]
+    traps = tuple(t and all(e[i] for e in each) for i, t in enumerate(plan.traps))
+    return dataclasses.replace(plan, traps=traps if any(traps) else ())
+
+
 def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, max_depth: Optional[int] = None,
                  sampler: Optional[str] = None, seed: Optional[int] = None, fresnel: Optional[str] = None,
                  branching: Optional[str] = None, capacity: Optional[float] = None) -> Float[Array, "B H W 3"]:
@@ -458,6 +468,7 @@ def render_batch(scenes, params=None, *, mesh=None, spp: Optional[int] = None, m
                      branching=branching, capacity=capacity)
     # whole levels: under vmap the chunks' lax.cond is a select that computes every chunk anyway
     plan = dataclasses.replace(plan, chunk=-1)
+    plan = _batch_traps(plan, scenes)
     stacked_scene = jax.tree.map(lambda *xs: jnp.stack(xs), *(_on_device(sc, dtype) for sc in scenes))
     stacked_params = jax.tree.map(lambda *xs: jnp.stack(xs), *(merge(sc, p, dtype) for sc, p in zip(scenes, per_scene)))
     seed = jnp.asarray(first.settings.seed if seed is None else seed, jnp.uint32)

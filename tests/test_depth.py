@@ -185,3 +185,29 @@ def test_the_gradient_program_is_the_same_size_at_every_depth():
     two, eight = size(2), size(8)
     assert two[1] == eight[1] and abs(two[0] - eight[0]) <= 10
     assert two[1] > 0  # the levels' loop, forward and backward
+
+
+def test_a_batch_ends_trapped_rays_only_in_spheres_sealed_in_every_scene():
+    """``render_batch`` shares one plan: a sphere ends trapped rays where it is sealed in every
+    scene of the batch (here a wall enters the ball in the second scene)."""
+    wall = {"type": "plane", "point": [0.5, 0, 0], "normal": [1, 0, 0], "material": "floor"}
+    far = jaxrt.scene_from_dict(dict(INSIDE, shapes=INSIDE["shapes"] + [dict(wall, point=[9, 0, 0])]))
+    cut = jaxrt.scene_from_dict(dict(INSIDE, shapes=INSIDE["shapes"] + [wall]))
+    plan = R.make_plan(far)
+    assert plan.traps == (True,) and R.make_plan(cut).traps == ()
+    assert R._batch_traps(plan, [far, far]).traps == (True,)
+    assert R._batch_traps(plan, [far, cut]).traps == ()
+
+
+@pytest.mark.slow  # a batch program and two renders (20-30 s)
+def test_a_batch_with_a_sphere_sealed_in_one_scene_renders_each_scene_as_alone(monkeypatch):
+    wall = {"type": "plane", "point": [0.5, 0, 0], "normal": [1, 0, 0], "material": "floor"}
+    far = jaxrt.scene_from_dict(dict(INSIDE, shapes=INSIDE["shapes"] + [dict(wall, point=[9, 0, 0])]))
+    cut = jaxrt.scene_from_dict(dict(INSIDE, shapes=INSIDE["shapes"] + [wall]))
+    batch = R._batch_traps
+    used = []
+    monkeypatch.setattr(R, "_batch_traps", lambda plan, scenes: used.append(batch(plan, scenes)) or used[-1])
+    images = np.asarray(jaxrt.render_batch([far, cut], max_depth=2))
+    assert [p.traps for p in used] == [()]
+    for image, scene in zip(images, (far, cut)):
+        np.testing.assert_allclose(image, np.asarray(jaxrt.render(scene, max_depth=2)), rtol=0, atol=1e-12)
