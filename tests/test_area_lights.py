@@ -252,6 +252,7 @@ def _gradient_scene():
         eye=(2.2, 1.2, 1.6), look_at=(0, 0.4, 0), width=8, height=6, fov=60, render={"max_depth": 1}))
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_radiance_derivatives_match_finite_differences_in_both_modes():
     scene = _gradient_scene()
     w = jnp.asarray(np.random.default_rng(0).normal(size=(6, 8, 3)))

@@ -277,6 +277,7 @@ def test_watertight_icosphere_renders_like_the_sphere():
     assert not np.isnan(a).any()
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 @pytest.mark.parametrize("accel", ROUTES)
 def test_gradients_through_a_mesh_render(accel):
     """check_grads (forward and reverse against finite differences, float64) through mesh

@@ -445,6 +445,7 @@ GLASS_DOC = doc(
     ambient=0.05, render={"max_depth": 3, "spp": 64, "sampler": "grid"})
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_tree_and_wavefront_agree_exactly_with_room_and_wavefront_reports_drops():
     s = jaxrt.scene_from_dict(GLASS_DOC)
     tree = np.asarray(jaxrt.render(s, branching="tree"))

@@ -247,6 +247,7 @@ def test_the_eta_derivative_matches_a_256_spp_difference_where_plain_ad_does_not
     assert slope() == g_ad  # plain AD is still the default, unchanged
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 @pytest.mark.parametrize("start", [1.1, 1.3, 1.6, 2.0, 2.5])
 def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
     """``fitting.fit`` (Levenberg-Marquardt) differentiates a refracting material's eta as the
@@ -308,6 +309,7 @@ def water_doc(width=64, height=48, tiles=6, size=6.0):
             "shapes": shapes}
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_the_eta_of_water_seen_from_below_is_found_from_every_start():
     """Snell's window's edge (the total-internal-reflection boundary) moves with eta; from 1.6 up
     the loss falls as eta grows towards 4 (the window shrinks away from a misaligned checker), so

@@ -145,6 +145,7 @@ def test_eta_derivative_is_exact_in_the_glass_scene(glass):
     np.testing.assert_allclose(ev.J[:, 0], fd.ravel(), atol=1e-7)
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_jacobian_by_parameter_equals_jacfwd(glass):
     """The fit's Jacobian takes one tangent per parameter and splits a colour's columns by image
     channel: equal to ``jax.jacfwd`` of the render in every channel of every colour (surface

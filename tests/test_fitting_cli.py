@@ -217,6 +217,7 @@ def test_ctrl_c_writes_the_best_result_so_far(files, tmp_path, capsys, monkeypat
     assert "interrupted after 2 steps" in stderr
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_a_second_fit_in_a_fresh_process_compiles_nothing(files, tmp_path):
     """The persistent compilation cache (on by default in the CLIs): a second ``fitting fit`` of
     the same problem, in a new process, loads every program and compiles none (JAX's own

@@ -257,6 +257,7 @@ def slab():
     return FlatRender(SLAB, paths, spp=1, sampler="center", max_depth=1, branching="tree")
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_slab_image_depends_on_every_parameter_kind(slab):
     img = slab.image(slab.theta)
     assert img.shape == (8, 12, 3) and bool(jnp.all(jnp.isfinite(img)))

@@ -143,6 +143,7 @@ def _check_derivatives(branching, accel, reverse_render=False, small=False):
     return shade, x0, t
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_derivatives_of_shade_are_the_render_s_float64():
     shade, x0, t = _check_derivatives("wavefront", "brute", small=True)
     # and against central finite differences, along the same direction

@@ -537,6 +537,7 @@ def test_render_grid_values_and_gradients_are_finite(camera, light, dtype):
         agree(g, j, rtol=(1e-3 if camera == "grazing" else 1e-4) if dt == np.float32 else 1e-9)
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 @pytest.mark.parametrize("camera,light", VARIANTS, ids=[f"{c}-{l}" for c, l in VARIANTS])
 def test_render_grid_matches_finite_differences(camera, light):
     """Central differences in every parameter entry at every grid point, float64. The slab has no
@@ -572,6 +573,7 @@ def test_render_grid_float32_gradients_match_float64(camera, light):
     assert np.all(np.abs(g32 - g64) <= 2e-3 * scale)
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_zero_area_faces_and_in_plane_triangle_leave_the_image_alone():
     """The same slab without the degenerate mesh and the edge-on triangle renders identically:
     neither is ever hit (float32, where the rounding is coarsest)."""
