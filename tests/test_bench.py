@@ -113,9 +113,12 @@ def test_bench_errors_shrink_with_spp_and_depth(bench):
     assert rmse["spp", "16 grid"] < rmse["spp", "1 center"]
     # deeper recursion: the mirror, the glass and the floor's reflection add the light the reference has
     assert rmse["max_depth", "2"] < rmse["max_depth", "1"] < rmse["max_depth", "0"]
-    # adaptive depth: the error grows as the threshold does (more of the deep light is cut)
+    # adaptive depth: thresholds up to 0.01 cut light far below this spp-1 image's noise (their
+    # RMSE within 2% of the render without one, either way: the cut interacts with the noise),
+    # 0.1 cuts the floor's second bounces and the glass's reflections (measured: 1.5x the RMSE)
     mw = [rmse["min_weight", f"{w} at max_depth 6"] for w in ("0 (off)", "0.001", "0.01", "0.1")]
-    assert mw[0] <= mw[1] <= mw[2] <= mw[3] and mw[0] < mw[3]
+    assert all(abs(m - mw[0]) <= 0.02 * mw[0] for m in mw[1:3])
+    assert mw[3] > 1.2 * mw[0]
     # float32 and float64 at the same samples differ by rounding only
     assert rmse["precision", "float32"] == pytest.approx(rmse["precision", "float64"], abs=1e-4)
     # the general program computes the same image as the specialized one
