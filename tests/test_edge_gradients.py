@@ -97,6 +97,7 @@ def test_the_step_comes_from_the_pixel_footprint(scene):
 # ------------------------------------------------------------------ spp 4: AD modes and the fit
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_the_image_is_the_same_and_the_derivative_is_the_difference_in_both_modes(scene):
     """Only eta is differentiated: jvp, grad and vjp run the compiled primal program three times
     (no AD program) and give exactly the central difference of the image."""
@@ -262,7 +263,8 @@ def test_fitting_fit_uses_the_pixel_derivative_for_eta_by_default(scene, start):
     assert res.steps == len(res.loss_history) - 1 and res.loss == min(res.loss_history)
 
 
-@pytest.mark.parametrize("sampler", ["stratified"] + [pytest.param(s, marks=pytest.mark.slow) for s in ("grid", "random")])
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
+@pytest.mark.parametrize("sampler", ["stratified", "grid", "random"])
 def test_one_eta_is_bracketed_from_every_start(sampler):
     """One unknown: ``solver="auto"`` brackets the minimum and shrinks the bracket on the loss
     values (Brent), checking the landing with the pixel derivative: every start lands on the
