@@ -97,7 +97,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         # no local term: nothing a trapped ray's later hits could add (``Plan.traps``)
         dark = [can_refract[i] and not (live(f"{m}.rho") or live(f"{m}.rho_s")) for i, m in enumerate(names)]
         mats = np.asarray(scene.geometry.spheres.material)
-        traps = tuple(bool(sealed and dark[k]) for sealed, k in zip(sealed_spheres(scene.geometry, float(scene.epsilon)), mats))
+        traps = tuple(bool(sealed and dark[k]) for sealed, k in zip(_sealed(scene), mats))
         traps = traps if any(traps) else ()
     mw = s.min_weight if min_weight is None else float(min_weight)
     if not (mw >= 0 and np.isfinite(mw)):
@@ -190,22 +190,33 @@ def _sharded_program(plan: Plan, mesh, rows: int):
                                  check_vma=False))
 
 
-_device_scenes: dict[int, tuple] = {}
+_per_object: dict[tuple, tuple] = {}
+
+
+def _cached(obj, tag, make):
+    """``make()`` computed once per live ``obj`` and ``tag`` (dropped when ``obj`` is collected)."""
+    key = (id(obj), tag)
+    hit = _per_object.get(key)
+    if hit is None or hit[0]() is not obj:
+        ref = weakref.ref(obj, lambda _, key=key: _per_object.pop(key, None))
+        _per_object[key] = hit = (ref, make())
+    return hit[1]
 
 
 def _on_device(scene: Scene, dtype) -> Scene:
     """The scene's arrays moved to the device once (meshes can be large), cached per dtype."""
-    key = (id(scene), np.dtype(dtype).name)
-    hit = _device_scenes.get(key)
-    if hit is None or hit[0]() is not scene:
+    def make():
         # drop what the program does not read (file name, render settings: they are in the
         # plan), so scenes that differ only there share one compiled program
         light = dataclasses.replace(scene, file=None, settings=Settings())
         with jax.ensure_compile_time_eval():  # concrete arrays even when render() is traced (jit, grad)
-            dev = _cast(light, dtype)
-        ref = weakref.ref(scene, lambda _, key=key: _device_scenes.pop(key, None))
-        _device_scenes[key] = hit = (ref, dev)
-    return hit[1]
+            return _cast(light, dtype)
+    return _cached(scene, ("device", np.dtype(dtype).name), make)
+
+
+def _sealed(scene: Scene) -> tuple[bool, ...]:
+    """``geometry.sealed`` of the scene's spheres, once per scene (it reads every patch)."""
+    return _cached(scene, "sealed", lambda: sealed_spheres(scene.geometry, float(scene.epsilon)))
 
 
 def render(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, spp: Optional[int] = None,
@@ -417,7 +428,7 @@ def _batch_traps(plan: Plan, scenes) -> Plan:
     every scene of a batch (``Plan.traps``: the scenes' geometry differs, their plan is one)."""
     if not plan.traps:
         return plan
-    each = [sealed_spheres(sc.geometry, float(sc.epsilon)) for sc in scenes]
+    each = [_sealed(sc) for sc in scenes]
     traps = tuple(t and all(e[i] for e in each) for i, t in enumerate(plan.traps))
     return dataclasses.replace(plan, traps=traps if any(traps) else ())
 
