@@ -105,6 +105,13 @@ class Plan:
     # channel is no ray. 0 where a weight parameter (``rho_r``, ``rho_t``, ``eta``) is varied or
     # the trace is recorded (``make_plan``): what a fit differentiates is never pruned.
     min_weight: float = 0.0
+    # forward renders (nothing differentiated, no record): a child is no ray where every
+    # contribution of its subtree would round away. Contributions are never negative, so a camera
+    # sample's radiance ``r`` only grows, and a child of weight ``w`` whose subtree's rays each
+    # return at most ``w * L`` (``L``: ``_materials.bound``, the scene's largest radiance at a hit)
+    # adds, at each of its hits, less than a quarter of half an ulp of ``r`` in every channel: an
+    # addition that leaves ``r`` as it is. Off (False) where a light kind has no bound (area lights).
+    rounds_away: bool = False
 
     @property
     def uses_fresnel(self) -> bool:
@@ -439,6 +446,18 @@ def _carries(plan: Plan, ok, w: V3):
     return ok & ((w.x != 0) | (w.y != 0) | (w.z != 0))
 
 
+def _audible(br: Branches, radiance: V3, bound: V3) -> Branches:
+    """``br`` without the children whose every later contribution rounds away (``Plan.rounds_away``):
+    a child of weight ``w`` stays where, in some channel, ``w * bound`` exceeds ``2^-(m+3)`` times
+    its sample's ``radiance`` so far (``m`` the mantissa's bits: a quarter of half an ulp)."""
+    frac = 2.0 ** -(jnp.finfo(radiance.dtype).nmant + 3)
+    r = radiance.map(lambda a: a[br.sample] * frac)
+    def heard(w):
+        loud = lambda wc, lc, rc: select(wc > 0, wc * lc, 0.0) > rc
+        return loud(w.x, bound.x, r.x) | loud(w.y, bound.y, r.y) | loud(w.z, bound.z, r.z)
+    return br._replace(alive=tuple(a & heard(w) for a, w in zip(br.alive, br.w)))
+
+
 def _pick(plan: Plan, br: Branches, key, offset) -> Branches:
     """The branches that become the next level: all of them, or (``"sample"``) one per ray."""
     if len(br.d) > 1 and plan.branching == "sample":
@@ -453,7 +472,7 @@ _KEEP_SEARCH = jax.checkpoint_policies.save_only_these_names(SEARCH)
 
 
 def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | None = None,
-             lazy: bool = False, record: bool = False):
+             lazy: bool = False, record: bool = False, cut=None):
     """``fn`` (one level: rays -> ``(contrib, children)``) on the live rays only; returns
     ``radiance`` plus the level's contributions (added at the rays' pixel samples), and the
     children: placed in ``sink`` chunk by chunk (``place(sink, children) -> sink``,
@@ -471,7 +490,8 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
     that are not differentiated: transposed, a read adds a whole level's cotangents per chunk,
     and XLA copies the sink's cotangents through every chunk's conditional (measured: the glass
     scene's gradient took 1.9x the time). Under ``vmap`` the ``cond`` becomes a select and every
-    chunk is computed.
+    chunk is computed. ``cut(children, radiance) -> children``: applied to each chunk's children
+    after its contributions are added (:func:`_audible`).
     """
     n = rays.alive.shape[0]
     chunks = -(-n // chunk)
@@ -508,6 +528,8 @@ def _chunked(fn, rays: Rays, chunk: int, radiance: V3, place=None, sink: Sink | 
         r = read(j, x, out)
         contrib, children, rec = run(j, r)
         acc = acc.map(lambda a, c: a.at[r.sample].add(c), contrib)
+        if cut is not None and children is not None:
+            children = cut(children, acc)
         return (acc, out if place is None else place(out, children)), (None if place else children, rec)
 
     def skip(carry, j, x):
@@ -616,6 +638,10 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
     dropped = jnp.zeros((), rays.o.dtype)
     sched = schedule(plan, n0)  # every choice of how the levels run
     zero = tangent_zero(params)
+    cut = None
+    if plan.rounds_away and not record:
+        bound = _materials.bound(plan, scene, mats, params)
+        cut = lambda br, radiance: _audible(br, radiance, bound)
 
     def level(rays, cap, radiance, depth, key, last, first=False, room=0):
         """One level; ``first``: the camera's (no offset from the origin: True, False, or traced
@@ -638,7 +664,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             sink = (_in_place(rays) if sched.in_place(n, size) else _sink(rays, size)) if placed else None
             radiance, out, *rec = _chunked(run, rays, sched.chunk, radiance.map(lambda r: r + zero),
                                            (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
-                                           sink, sched.lazy, record)
+                                           sink, sched.lazy, record, None if last else cut)
             rec = rec[0] if record else None
             if placed:
                 return _filled(out, nxt), radiance, out.dropped, rec
@@ -649,6 +675,8 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             children = _linked(children, 0) if record else children
             # the camera batch is in sample order (``rays.sample == arange``): a plain add, no scatter
             radiance = radiance + contrib if first is True else radiance.map(lambda r, c: r.at[rays.sample].add(c), contrib)
+            if cut is not None and children is not None:
+                children = cut(children, radiance)
         if last:
             return None, radiance, jnp.zeros((), radiance.dtype), rec
         rays, lost = _compact(pick(children), nxt, size)

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import math
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -109,6 +112,34 @@ def local(plan, scene, at: Materials, params, frame) -> V3:
             at_points = Materials(*(None if f is None else each(f) for f in at[:-1]), textures=None)
             out = out + total(highlight(plan, each(frame.material), at_points, li, each(frame.n), l, each(frame.v)))
     return out
+
+
+def bound(plan, scene, mats: Materials, params):
+    """An upper bound, per channel (:class:`~jaxrt._math.V3` of scalars), on the radiance any
+    ray of the scene can return at its next hit: the background, or the largest local term of
+    any material (ambient, Lambert and highlight each at their lobe's maximum 1, every light at
+    its largest ``L_i`` on a surface, ``lights.reach``); ``inf`` where it does not hold: a light
+    kind without a bound, a negative parameter, or a ``rho_r`` or ``rho_t`` above 1 (then a
+    child's weight could exceed its parent's). Not differentiated."""
+    mats, params = jax.lax.stop_gradient((mats, params))
+    reach = _lights.reach(scene.lights, jax.lax.stop_gradient(scene.geometry))
+    chan = lambda v: jnp.stack([jnp.asarray(c) for c in (v.x, v.y, v.z)], axis=-1)  # (..., 3)
+    rows = lambda f: chan(getattr(mats, f).map(lambda c: jnp.stack([jnp.asarray(a) for a in c])))
+    table = {f: rows(f) for f in COLOR_FIELDS}  # (M, 3) each
+    for t, texels in zip(plan.textures, mats.textures):  # a textured field's largest texel
+        peak = jnp.max(jnp.asarray(texels).reshape(-1, 3), axis=0) * jnp.asarray(t.scale)
+        table[t.field] = table[t.field].at[t.material].set(peak)
+    vec = lambda a: jnp.broadcast_to(jnp.asarray(a), (3,))
+    ambient, background = vec(params["ambient"]), vec(params["background"])
+    powers = [vec(params[p]) for p in scene.lights.paths]
+    inc = sum((pw * g for pw, g in zip(powers, reach or ())), jnp.zeros((3,), ambient.dtype))
+    local = jnp.max(table["rho"] / math.pi * (ambient + inc) + table["rho_s"] * inc, axis=0)
+    out = jnp.maximum(local, background) * 1.001  # a margin for the rounding of the terms
+    values = [ambient, background, *powers, *table.values()]
+    ok = (reach is not None) & jnp.all(jnp.stack([jnp.all(v >= 0) for v in values]))
+    ok = ok & jnp.all(table["rho_r"] <= 1) & jnp.all(table["rho_t"] <= 1) & jnp.all(jnp.isfinite(out))
+    out = jnp.where(ok, out, jnp.inf)
+    return V3(out[0], out[1], out[2])
 
 
 def _per_point(a):

@@ -116,7 +116,7 @@ def trace(scene: Scene, params: Optional[Mapping[str, Array]] = None, *, varied:
     plan = make_plan(scene, names, spp=spp, max_depth=max_depth, sampler=sampler, fresnel=fresnel,
                      branching=branching, capacity=capacity, accel=accel, lazy=True)
     # and nothing is pruned by weight: a record is shaded at other weights (``Plan.min_weight``)
-    plan = dataclasses.replace(plan, forward_only=False, min_weight=0.0)
+    plan = dataclasses.replace(plan, forward_only=False, min_weight=0.0, rounds_away=False)
     h, w = scene.camera.height, scene.camera.width
     rows = h if tile is None else max(1, min(h, int(tile)))
     if tile is None:  # a large image is traced in tiles, as a forward render is (its levels stay in cache)

@@ -15,6 +15,7 @@ from jaxtyping import Array, Float
 
 from . import _edge
 from . import _materials
+from . import lights as _lights
 from ._integrator import BRANCHING, Plan, Rays, trace
 from ._camera import camera_rays
 from . import _tricks
@@ -123,6 +124,7 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         highlight=scene.highlight,
         traps=traps,
         min_weight=mw if any(can_reflect) or any(can_refract) else 0.0,
+        rounds_away=forward and (any(can_reflect) or any(can_refract)) and _lights.bounded(scene.lights),
     )
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -211,3 +212,100 @@ def test_a_batch_with_a_sphere_sealed_in_one_scene_renders_each_scene_as_alone(m
     assert [p.traps for p in used] == [()]
     for image, scene in zip(images, (far, cut)):
         np.testing.assert_allclose(image, np.asarray(jaxrt.render(scene, max_depth=2)), rtol=0, atol=1e-12)
+
+
+# --- contributions that round away (Plan.rounds_away) ------------------------------------------
+
+def test_the_nearest_surface_bounds_the_distance_from_a_point():
+    from jaxrt.geometry import nearest
+    geom = Geometry(_spheres(((0, 0, 0), 1.0)), _plane((0, -3, 0), (0, 1, 0)),
+                    _triangle((4, 0, 0), (1, 0, 0), (0, 1, 0)))
+    np.testing.assert_allclose(nearest(geom, np.array([0.0, 0.0, 2.5])), 1.5)  # the sphere, from outside
+    np.testing.assert_allclose(nearest(geom, np.array([0.0, 0.2, 0.0])), 0.8)  # from inside
+    np.testing.assert_allclose(nearest(geom, np.array([0.0, -2.5, 0.0])), 0.5)  # the plane
+    np.testing.assert_allclose(nearest(geom, np.array([4.5, 0.5, 0.25])), 0.25)  # the triangle's box
+    assert np.isinf(nearest(Geometry(None, None, None), np.zeros(3)))
+
+
+LIT = {
+    "camera": {"eye": [0, 1, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "fov": 40, "width": 4, "height": 3},
+    "render": {"max_depth": 4}, "background": [0.1, 0.2, 0.3], "ambient": 0.5,
+    "materials": {"a": {"rho": [0.6, 0.5, 0.4], "rho_s": 0.3, "rho_r": 0.5}, "b": {"rho": 0.9}},
+    "shapes": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "a"},
+               {"type": "sphere", "center": [0, 0.5, 0], "radius": 0.5, "material": "b"}],
+    "lights": [{"type": "point", "position": [0, 2, 0], "power": 100},
+               {"type": "directional", "direction": [0, 1, 0], "irradiance": [1, 2, 3]}],
+}
+
+
+def test_the_radiance_bound_is_the_largest_local_term_at_the_nearest_surface():
+    """The point light is 1 from the sphere's top (its nearest surface): ``L_i <= 100 / (4 pi)``;
+    the directional light's ``L_i`` is its irradiance everywhere."""
+    from jaxrt import _integrator as I, _materials as M
+    scene = jaxrt.scene_from_dict(LIT)
+    plan = R.make_plan(scene)
+    assert plan.rounds_away
+    p = {k: np.asarray(v) for k, v in scene.params.items()}
+    li = 100 / (4 * np.pi) + np.array([1.0, 2, 3])
+    a = np.array([0.6, 0.5, 0.4]) / np.pi * (0.5 + li) + 0.3 * li
+    b = 0.9 / np.pi * (0.5 + li)
+    want = np.maximum(np.maximum(a, b), [0.1, 0.2, 0.3]) * 1.001
+    got = M.bound(plan, scene, M.table(scene.materials, p, np.float64), p)
+    np.testing.assert_allclose([got.x, got.y, got.z], want, rtol=1e-12)
+    # no bound: a child could outweigh its parent, or a negative value could lower a radiance
+    for change in ({"a.rho_r": np.array([0.5, 1.5, 0.5])}, {"b.rho": np.array([0.9, -0.1, 0.9])}):
+        got = M.bound(plan, scene, M.table(scene.materials, dict(p, **change), np.float64), dict(p, **change))
+        assert np.all(np.isinf([got.x, got.y, got.z])), change
+
+
+def test_only_forward_renders_with_bounded_lights_cut_what_rounds_away():
+    scene = jaxrt.scene_from_dict(LIT)
+    assert R.make_plan(scene).rounds_away
+    assert not R.make_plan(scene, ("b.rho",)).rounds_away  # differentiated: every tangent is kept
+    assert not R.make_plan(scene, max_depth=0).rounds_away  # no child rays
+    assert not jaxrt.trace(scene).plan.rounds_away  # a record is shaded at other values
+    panel = {"type": "quad", "corner": [-0.5, 2, -0.5], "edge1": [1, 0, 0], "edge2": [0, 0, 1], "material": "b"}
+    area = dict(LIT, shapes=LIT["shapes"] + [panel], lights=[{"type": "area", "shape": 2, "radiance": 1.0}])
+    assert not R.make_plan(jaxrt.scene_from_dict(area)).rounds_away  # an area light bounds no L_i
+
+
+def test_a_child_stays_a_ray_while_its_subtree_can_change_its_sample():
+    from jaxrt import _integrator as I
+    from jaxrt._math import V3
+    one = lambda *v: V3(*(np.array(v, np.float32),) * 3)
+    frac = 2.0**-26
+    radiance = one(1.0, 0.0)  # sample 0 at 1, sample 1 at 0 (nothing rounds away from 0)
+    w = V3(np.array([0.9 * frac, 1.1 * frac, 1e-30], np.float32), np.zeros(3, np.float32), np.zeros(3, np.float32))
+    br = I.Branches(None, np.array([0, 0, 1]), (None,), (w,), (np.ones(3, bool),))
+    out = I._audible(br, radiance, one(1.0))
+    assert out.alive[0].tolist() == [False, True, True]
+
+
+def test_cutting_what_rounds_away_changes_no_bit_of_the_image(monkeypatch):
+    """The bundled scene at depth 20, where its weights fall below 1e-10 by the
+    thousand: the image with the cut is the image without it, bit for bit (a capacity that never
+    binds, so the render without it drops nothing either)."""
+    scene = _bundled()
+    kw = dict(max_depth=20, capacity=64.0, spp=1, sampler="center")
+    small = jaxrt.scene_from_dict(dict(json.load(open(jaxrt.__path__[0] + "/scenes/default.json")),
+                                       camera=dict(scene_camera(), width=32, height=24)))
+    with jax.enable_x64(False):
+        cut = np.asarray(jaxrt.render(small, **kw))
+        make = R.make_plan
+        monkeypatch.setattr(R, "make_plan", lambda *a, **k: dataclasses.replace(make(*a, **k), rounds_away=False))
+        whole = np.asarray(jaxrt.render(small, **kw))
+    assert np.array_equal(cut, whole)
+
+
+def scene_camera():
+    return json.load(open(jaxrt.__path__[0] + "/scenes/default.json"))["camera"]
+
+
+def test_between_two_mirrors_for_ever_the_pixel_is_the_whole_series():
+    """Two facing mirrors and ``max_depth`` 10^6: the path ends where its terms round away, the
+    pixel is the geometric series' sum ``(rho/pi) k_a / (1 - 0.6)``."""
+    scene = jaxrt.scene_from_dict(dict(MIRRORS, render={"max_depth": 10**6}))
+    want = 0.5 / np.pi / (1 - 0.6)
+    np.testing.assert_allclose(np.asarray(jaxrt.render(scene))[0, 0], want, rtol=1e-14)
+    with jax.enable_x64(False):
+        np.testing.assert_allclose(np.asarray(jaxrt.render(scene))[0, 0], want, rtol=1e-6)

@@ -222,5 +222,27 @@ def sealed(geom: Geometry, margin: float) -> tuple[bool, ...]:
     return tuple(bool(x) for x in ~near)
 
 
+def nearest(geom: Geometry, p) -> jnp.ndarray:
+    """A lower bound on the distance from the point ``p`` (3,) to every surface of ``geom``
+    (traced arrays): exact for spheres and planes, a patch's bounding box for patches; ``inf``
+    without shapes."""
+    p = jnp.asarray(p)
+    out = jnp.asarray(jnp.inf, p.dtype)
+    if geom.spheres is not None:
+        c, r = jnp.asarray(geom.spheres.center), jnp.asarray(geom.spheres.radius)
+        out = jnp.minimum(out, jnp.min(jnp.abs(jnp.linalg.norm(c - p, axis=-1) - r)))
+    if geom.planes is not None:
+        pt, nn = jnp.asarray(geom.planes.point), jnp.asarray(geom.planes.normal)
+        out = jnp.minimum(out, jnp.min(jnp.abs(jnp.sum((p - pt) * nn, axis=-1))))
+    if geom.patches is not None:
+        pa = geom.patches
+        v0, e1, e2 = jnp.asarray(pa.v0), jnp.asarray(pa.e1), jnp.asarray(pa.e2)
+        far = jnp.where(jnp.asarray(pa.quad)[:, None], v0 + e1 + e2, v0)
+        corners = jnp.stack([v0, v0 + e1, v0 + e2, far], axis=1)
+        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        out = jnp.minimum(out, jnp.min(jnp.linalg.norm(jnp.clip(p, lo, hi) - p, axis=-1)))
+    return out
+
+
 __all__ = ["Geometry", "Spheres", "Planes", "Patches", "Hit", "Surface", "closest_hit", "occluded", "surface", "sealed",
-           "MISS", "SPHERE", "PLANE", "PATCH"]
+           "nearest", "MISS", "SPHERE", "PLANE", "PATCH"]

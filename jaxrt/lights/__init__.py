@@ -124,6 +124,19 @@ def emitted(lights: Lights, params, flags) -> V3:
     return out
 
 
+def reach(lights: Lights, geom) -> tuple | None:
+    """Per light, an upper bound on its geometric factor at any surface point of ``geom``
+    (:attr:`LightKind.reach`), or None where some light's kind has none."""
+    if any(kind.reach is None for _, kind, _ in _each(lights)):
+        return None
+    return tuple(kind.reach(arrays, geom) for _, kind, arrays in _each(lights))
+
+
+def bounded(lights: Lights) -> bool:
+    """Whether every light's kind bounds its geometric factor (:func:`reach`)."""
+    return all(kind.reach is not None for _, kind, _ in _each(lights))
+
+
 def with_samples(lights: Lights, samples: int) -> Lights:
     """``lights`` with ``samples`` points per face on every light that has points per face
     (area lights); the others as they are."""
@@ -133,4 +146,4 @@ def with_samples(lights: Lights, samples: int) -> Lights:
 
 
 __all__ = ["Lights", "LightKind", "Points", "Sampling", "Faces", "REGISTRY", "PointLight", "DirectionalLight",
-           "AreaLight", "area_light", "parse", "with_samples", "shadowed", "directions", "emitters", "seen", "emitted"]
+           "AreaLight", "area_light", "parse", "with_samples", "reach", "bounded", "shadowed", "directions", "emitters", "seen", "emitted"]

@@ -31,4 +31,5 @@ def points(light: DirectionalLight, x: V3, sampling) -> Points:
     return Points(V3.of(light.direction), 1.0, jnp.inf)
 
 
-KIND = LightKind("directional", "irradiance", parse, points, lambda light: V3.of(light.direction))
+KIND = LightKind("directional", "irradiance", parse, points, lambda light: V3.of(light.direction),
+                 reach=lambda light, geom: 1.0)

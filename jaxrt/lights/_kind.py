@@ -60,6 +60,11 @@ class LightKind(NamedTuple):
     # (arrays, samples) -> arrays: the light with ``samples`` points per face (kinds that have
     # them; None for the others)
     resample: Optional[Callable] = None
+    # (arrays, geometry: jaxrt.geometry.Geometry) -> scalar: an upper bound on the geometric factor
+    # ``g`` at any surface point of the scene (traced); None where there is none (an area light
+    # seen from a surface that touches it). It bounds the radiance a path can still return
+    # (``jaxrt._integrator.radiance_bound``).
+    reach: Optional[Callable] = None
 
 
 class Faces(NamedTuple):

@@ -5,9 +5,11 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._math import V3, dot, safe_div, safe_sqrt, scale
+from ..geometry import nearest
 from ._kind import Incident, LightKind, Points
 
 
@@ -38,4 +40,10 @@ def points(light: PointLight, x: V3, sampling) -> Points:
     return Points(*geometry(V3.of(light.position), x))
 
 
-KIND = LightKind("point", "power", parse, points, lambda light: None)
+def reach(light: PointLight, geom):
+    """``1 / (4 pi d^2)``, ``d`` the distance from the light to the nearest surface (a bound)."""
+    d = nearest(geom, light.position)
+    return safe_div(1.0, 4.0 * math.pi * d * d, jnp.inf)
+
+
+KIND = LightKind("point", "power", parse, points, lambda light: None, reach=reach)
