@@ -110,7 +110,9 @@ class Plan:
     # sample's radiance ``r`` only grows, and a child of weight ``w`` whose subtree's rays each
     # return at most ``w * L`` (``L``: ``_materials.bound``, the scene's largest radiance at a hit)
     # adds, at each of its hits, less than a quarter of half an ulp of ``r`` in every channel: an
-    # addition that leaves ``r`` as it is. Off (False) where a light kind has no bound (area lights).
+    # addition that leaves ``r`` as it is. Off (False) where a light kind has no bound (area lights)
+    # and under ``"sample"`` branching between two kinds (a chosen child's weight, divided by its
+    # probability, can exceed its parent's).
     rounds_away: bool = False
 
     @property

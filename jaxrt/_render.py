@@ -124,7 +124,10 @@ def make_plan(scene: Scene, varied=(), *, spp=None, max_depth=None, sampler=None
         highlight=scene.highlight,
         traps=traps,
         min_weight=mw if any(can_reflect) or any(can_refract) else 0.0,
-        rounds_away=forward and (any(can_reflect) or any(can_refract)) and _lights.bounded(scene.lights),
+        # (not where "sample" branching chooses between two kinds: the chosen child's weight,
+        # divided by its probability, can exceed its parent's in a channel)
+        rounds_away=forward and (any(can_reflect) or any(can_refract)) and _lights.bounded(scene.lights)
+        and not (branching == "sample" and any(can_reflect) and any(can_refract)),
     )
 
 

@@ -263,10 +263,31 @@ def test_only_forward_renders_with_bounded_lights_cut_what_rounds_away():
     assert R.make_plan(scene).rounds_away
     assert not R.make_plan(scene, ("b.rho",)).rounds_away  # differentiated: every tangent is kept
     assert not R.make_plan(scene, max_depth=0).rounds_away  # no child rays
-    assert not jaxrt.trace(scene).plan.rounds_away  # a record is shaded at other values
+    glass = jaxrt.scene_from_dict(dict(LIT, materials=dict(LIT["materials"], b={"rho_r": 1, "rho_t": 1, "eta": 1.5})))
+    assert R.make_plan(glass).rounds_away and R.make_plan(scene, branching="sample").rounds_away
+    # a sampled branch's weight is divided by its probability: it can outweigh its parent
+    assert not R.make_plan(glass, branching="sample").rounds_away
+    assert not _record_plan(scene).rounds_away  # a record is shaded at other values
     panel = {"type": "quad", "corner": [-0.5, 2, -0.5], "edge1": [1, 0, 0], "edge2": [0, 0, 1], "material": "b"}
     area = dict(LIT, shapes=LIT["shapes"] + [panel], lights=[{"type": "area", "shape": 2, "radiance": 1.0}])
     assert not R.make_plan(jaxrt.scene_from_dict(area)).rounds_away  # an area light bounds no L_i
+
+
+def _record_plan(scene):
+    """The plan ``jaxrt.trace`` would trace ``scene`` with (stopped at its size check: nothing compiled)."""
+    from jaxrt import _passes
+
+    class Planned(Exception):
+        pass
+
+    def stop(w, h, plan, *a, **k):
+        raise Planned(plan)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_passes, "check_size", stop)
+        with pytest.raises(Planned) as got:
+            jaxrt.trace(scene)
+    return got.value.args[0]
 
 
 def test_a_child_stays_a_ray_while_its_subtree_can_change_its_sample():

@@ -222,6 +222,7 @@ def test_every_mode_agrees_under_jit_with_eta_alone_and_with_a_smooth_parameter(
 # ---------------------------------------------------- spp 64: against a 256-spp finite difference
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_the_eta_derivative_matches_a_256_spp_difference_where_plain_ad_does_not(scene):
     """d/d eta of the sum of squared differences to a target at eta 1.5, at eta 1.4 and spp 64,
     against the same loss differentiated through the central difference of a 256-spp render (four

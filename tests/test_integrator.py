@@ -138,7 +138,7 @@ def test_render_is_lazy_unless_a_parameter_is_traced(monkeypatch):
     jax.make_jaxpr(lambda e: jaxrt.render(scene, {"glass.eta": e}))(1.6)  # traced: under jit, grad, vmap
     assert [p.lazy for p in seen] == [True, True, False]
     assert [p.forward_only for p in seen] == [True, True, False]  # the levels' while loop: forward only
-    assert dataclasses.replace(seen[1], lazy=False, forward_only=False) == seen[2]  # the only differences
+    assert dataclasses.replace(seen[1], lazy=False, forward_only=False, rounds_away=False) == seen[2]  # the only differences
 
 
 def test_chunks_without_live_rays_compute_nothing():

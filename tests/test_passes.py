@@ -155,7 +155,10 @@ def test_derivatives_of_shade_are_the_render_s_float64():
 @pytest.mark.slow
 @pytest.mark.parametrize("branching,accel", DERIVATIVE_MODES)
 def test_derivatives_of_shade_are_the_render_s_in_the_other_modes(branching, accel):
-    _check_derivatives(branching, accel, reverse_render=True)
+    # the render's own reverse mode compiled for "sample" only, for the slow set's time (the
+    # exact tree's levels are unrolled, doubling); shade's reverse mode is checked in every mode,
+    # as the adjoint of its forward mode, which equals the render's
+    _check_derivatives(branching, accel, reverse_render=branching == "sample")
 
 
 def test_a_varied_term_of_weight_zero_is_traced_and_can_grow():

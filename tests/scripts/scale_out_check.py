@@ -40,7 +40,9 @@ for branching in ("wavefront", "sample"):
     if branching == "sample":  # the wavefront's tiles: tests/test_scale_out.py::test_tiles_in_process
         check(f"tiled render ({branching}, tile 4)", jaxrt.render(scene, tile=4, **kw), ref)
 
-loss = lambda p, **kw: jnp.sum(jaxrt.render(scene, p, spp=1, **kw) ** 2)
+# the gradients at max_depth 1 (one bounce of each kind, no loop over levels): the sharding and
+# the tiles of a differentiated render are what is checked, and its programs compile in less time
+loss = lambda p, **kw: jnp.sum(jaxrt.render(scene, p, spp=1, max_depth=1, **kw) ** 2)
 p0 = {"glass.eta": jnp.asarray(1.45), "plastic.rho": jnp.asarray([0.5, 0.2, 0.1]), "plastic.p": jnp.asarray(30.0)}
 g_ref = jax.grad(loss)(p0)
 for name, kw in (("sharded", dict(mesh=mesh)), ("tiled", dict(tile=4))):
@@ -61,7 +63,7 @@ check("batched views sharded (3 views on 4 devices)", jaxrt.render_batch(views, 
 etas = jnp.asarray([1.2, 1.5, 1.8, 2.1, 2.4])
 check("batched params", jaxrt.render_batch(scene, {"glass.eta": etas}, spp=1),
       np.stack([np.asarray(jaxrt.render(scene, {"glass.eta": e}, spp=1)) for e in etas]))
-mv = lambda e, **kw: jnp.sum(jaxrt.render_batch(views, {"glass.eta": e}, spp=1, **kw) ** 2)
+mv = lambda e, **kw: jnp.sum(jaxrt.render_batch(views, {"glass.eta": e}, spp=1, max_depth=1, **kw) ** 2)
 check("multi-view grad, views sharded", jax.grad(lambda e: mv(e, mesh=mesh))(1.5), jax.grad(mv)(1.5), 1e-9)
 
 # a textured scene (issue 25): the texture's lookups and its gradient split over the devices too
