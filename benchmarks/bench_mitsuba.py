@@ -64,6 +64,7 @@ import json
 import math
 import os
 import platform
+import re
 import statistics
 import sys
 import tempfile
@@ -585,7 +586,11 @@ def profile(name, scene, spp, log):
         dev = R._on_device(scene, dtype)
         h = scene.camera.height
         compiled = R._render_rows.lower(dev, merged, jnp.asarray(0, jnp.uint32), plan, 0, h).compile()
-        op_names = _op_names(compiled.as_text())
+        text = compiled.as_text()
+        op_names = _op_names(text)
+        # the instructions that hold others (a conditional named after JAX's ``cond``: ``cond.105``),
+        # whose time is their contents': counted, they doubled a profile's "glue"
+        containers = set(re.findall(r"%([\w.\-]+) = [^\n]*? (?:while|conditional|call)\(", text))
         run = lambda s: jax.block_until_ready(compiled(dev, merged, jnp.asarray(s, jnp.uint32), 0))  # noqa: E731
         run(0)
         t0 = time.perf_counter()
@@ -603,7 +608,7 @@ def profile(name, scene, spp, log):
         if e.get("ph") != "X" or "hlo_op" not in e.get("args", {}):
             continue
         op = e["args"]["hlo_op"]
-        if op.startswith(("while", "conditional", "call")):  # containers: their ops are counted inside
+        if op in containers:  # while loops, conditionals, calls: their ops are counted inside
             continue
         st = _stage(op_names.get(op, ""))
         by[st] = by.get(st, 0.0) + e.get("dur", 0.0) / 1e3
@@ -687,8 +692,8 @@ def level_occupancy(scene, spp):
                                    jax.random.fold_in(key, depth))
             if not children:
                 break
-            rays, _ = I._next_level(plan, children, jax.random.fold_in(key, 1_000_003 + depth), 0,
-                                         max(1, int(np.ceil(plan.capacity * n))))
+            cap = max(1, int(np.ceil(plan.capacity * n)))
+            rays, _ = I._compact(I._pick(plan, children, jax.random.fold_in(key, 1_000_003 + depth), 0), cap, cap)
     return dict(camera_rays=n, levels=levels)
 
 
