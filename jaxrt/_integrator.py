@@ -666,7 +666,7 @@ def trace(plan: Plan, scene, mats: Materials, params, rays: Rays, key, eps, offs
             sink = (_in_place(rays) if sched.in_place(n, size) else _sink(rays, size)) if placed else None
             radiance, out, *rec = _chunked(run, rays, sched.chunk, radiance.map(lambda r: r + zero),
                                            (lambda s, br: _place(s, pick(br), nxt)) if placed else None,
-                                           sink, sched.lazy, record, None if last else cut)
+                                           sink, sched.lazy, record, cut)
             rec = rec[0] if record else None
             if placed:
                 return _filled(out, nxt), radiance, out.dropped, rec

@@ -306,7 +306,6 @@ def test_cutting_what_rounds_away_changes_no_bit_of_the_image(monkeypatch):
     """The bundled scene at depth 20, where its weights fall below 1e-10 by the
     thousand: the image with the cut is the image without it, bit for bit (a capacity that never
     binds, so the render without it drops nothing either)."""
-    scene = _bundled()
     kw = dict(max_depth=20, capacity=64.0, spp=1, sampler="center")
     small = jaxrt.scene_from_dict(dict(json.load(open(jaxrt.__path__[0] + "/scenes/default.json")),
                                        camera=dict(scene_camera(), width=32, height=24)))

@@ -127,7 +127,7 @@ def emitted(lights: Lights, params, flags) -> V3:
 def reach(lights: Lights, geom) -> tuple | None:
     """Per light, an upper bound on its geometric factor at any surface point of ``geom``
     (:attr:`LightKind.reach`), or None where some light's kind has none."""
-    if any(kind.reach is None for _, kind, _ in _each(lights)):
+    if not bounded(lights):
         return None
     return tuple(kind.reach(arrays, geom) for _, kind, arrays in _each(lights))
 
