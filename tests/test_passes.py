@@ -161,6 +161,7 @@ def test_derivatives_of_shade_are_the_render_s_in_the_other_modes(branching, acc
     _check_derivatives(branching, accel, reverse_render=branching == "sample")
 
 
+@pytest.mark.slow  # out of the README's command for its 10-minute budget (CI runs the slow set too)
 def test_a_varied_term_of_weight_zero_is_traced_and_can_grow():
     small = _doc(small=True)
     doc = {**small, "materials": {**small["materials"], "floor": {"rho": [0.6, 0.6, 0.5]}}}  # no mirror

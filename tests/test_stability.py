@@ -518,9 +518,10 @@ class Grid:
         return val, g, jax.vmap(jax.jacfwd(self.loss))(self.points)
 
 
-# the float32 grid is its own compiled program (about a minute on 2 cores): in the slow set, with
-# the float32-against-float64 check that shares it (whose float64 half the README's command compiled)
-GRID_DTYPES = ["float64", pytest.param("float32", marks=pytest.mark.slow)]
+# each dtype's grid is its own compiled program (about a minute on 2 cores): both in the slow set,
+# out of the README's command for its 10-minute budget, with the float32-against-float64 check
+# that shares them (CI runs the slow set too)
+GRID_DTYPES = [pytest.param("float64", marks=pytest.mark.slow), pytest.param("float32", marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize("dtype", GRID_DTYPES)
